@@ -1,0 +1,1 @@
+//! Map building (being written).

@@ -1,0 +1,133 @@
+//! Poses and rigid fits in the plane. A pose is an [`Isometry2`] named by the frames it maps between,
+//! `b_from_a`: it takes points in frame `a` to frame `b` (small_gicp's `T_target_source`).
+//! Angles are radians, counter-clockwise, wrapped to (-pi, pi].
+
+use nalgebra::{Isometry2, Point2, Vector2};
+use std::f64::consts::PI;
+
+/// A rigid 2D transform `b_from_a` [m, rad].
+pub type Pose2 = Isometry2<f64>;
+
+/// Builds a pose from a translation [m] and heading [rad].
+pub fn pose2(x_m: f64, y_m: f64, theta_rad: f64) -> Pose2 {
+    Isometry2::new(Vector2::new(x_m, y_m), theta_rad)
+}
+
+/// The heading of a pose [rad], in (-pi, pi].
+pub fn heading(pose: &Pose2) -> f64 {
+    pose.rotation.angle()
+}
+
+/// Wraps an angle to (-pi, pi] [rad]; non-finite input stays non-finite.
+pub fn wrap_angle(angle_rad: f64) -> f64 {
+    if !angle_rad.is_finite() {
+        return angle_rad;
+    }
+    let wrapped = (angle_rad + PI).rem_euclid(2.0 * PI) - PI;
+    if wrapped <= -PI {
+        wrapped + 2.0 * PI
+    } else {
+        wrapped
+    }
+}
+
+/// The signed smallest difference `a - b` of two angles [rad], in (-pi, pi].
+pub fn angle_diff(a_rad: f64, b_rad: f64) -> f64 {
+    wrap_angle(a_rad - b_rad)
+}
+
+/// Translation [m] and absolute rotation [rad] between two poses of the same frames.
+pub fn pose_error(estimate: &Pose2, truth: &Pose2) -> (f64, f64) {
+    let translation = (estimate.translation.vector - truth.translation.vector).norm();
+    let rotation = angle_diff(heading(estimate), heading(truth)).abs();
+    (translation, rotation)
+}
+
+/// Closed-form weighted least-squares rigid fit (2D Kabsch/Umeyama without scale): the pose
+/// `target_from_source` minimising `sum w_i |target_i - T source_i|^2`. Returns `None` when fewer than
+/// two pairs carry weight or the points are degenerate (all coincident).
+pub fn fit_rigid_weighted(
+    source: &[Point2<f64>],
+    target: &[Point2<f64>],
+    weights: &[f64],
+) -> Option<Pose2> {
+    if source.len() != target.len() || source.len() != weights.len() || source.len() < 2 {
+        return None;
+    }
+    let total: f64 = weights.iter().filter(|w| w.is_finite() && **w > 0.0).sum();
+    if total <= 0.0 {
+        return None;
+    }
+    let mut mean_source = Vector2::zeros();
+    let mut mean_target = Vector2::zeros();
+    for ((s, t), &w) in source.iter().zip(target).zip(weights) {
+        if w.is_finite() && w > 0.0 {
+            mean_source += s.coords * w;
+            mean_target += t.coords * w;
+        }
+    }
+    mean_source /= total;
+    mean_target /= total;
+    // Cross-covariance terms: the optimal angle is atan2(sum w (s x t), sum w (s . t)).
+    let (mut dot, mut cross) = (0.0, 0.0);
+    for ((s, t), &w) in source.iter().zip(target).zip(weights) {
+        if w.is_finite() && w > 0.0 {
+            let a = s.coords - mean_source;
+            let b = t.coords - mean_target;
+            dot += w * a.dot(&b);
+            cross += w * (a.x * b.y - a.y * b.x);
+        }
+    }
+    if dot.abs() < 1e-12 && cross.abs() < 1e-12 {
+        return None;
+    }
+    let theta = cross.atan2(dot);
+    let rotation = nalgebra::Rotation2::new(theta);
+    let translation = mean_target - rotation * mean_source;
+    Some(Isometry2::new(translation, theta))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wrap_angle_keeps_half_open_interval() {
+        assert!((wrap_angle(PI) - PI).abs() < 1e-12);
+        assert!((wrap_angle(-PI) - PI).abs() < 1e-12);
+        assert!((wrap_angle(3.0 * PI / 2.0) + PI / 2.0).abs() < 1e-12);
+        assert!((wrap_angle(-7.0) - (-7.0 + 2.0 * PI)).abs() < 1e-12);
+        assert!((angle_diff(3.1, -3.1) - (6.2 - 2.0 * PI)).abs() < 1e-12);
+        assert!(wrap_angle(f64::NAN).is_nan());
+    }
+
+    #[test]
+    fn rigid_fit_recovers_known_transform() {
+        let map_from_scan = pose2(2.0, -1.5, 2.5);
+        let source: Vec<Point2<f64>> = (0..10)
+            .map(|i| Point2::new((i as f64 * 0.7).sin() * 3.0, i as f64 * 0.4 - 1.0))
+            .collect();
+        let target: Vec<Point2<f64>> = source.iter().map(|p| map_from_scan * p).collect();
+        let weights = vec![1.0; source.len()];
+        let fit = fit_rigid_weighted(&source, &target, &weights).unwrap();
+        let (dt, dr) = pose_error(&fit, &map_from_scan);
+        assert!(dt < 1e-9 && dr < 1e-9, "{dt} {dr}");
+    }
+
+    #[test]
+    fn rigid_fit_ignores_zero_weight_outlier() {
+        let truth = pose2(-0.3, 0.8, -1.0);
+        let source = vec![
+            Point2::new(0.0, 0.0),
+            Point2::new(1.0, 0.0),
+            Point2::new(0.0, 2.0),
+            Point2::new(5.0, 5.0),
+        ];
+        let mut target: Vec<Point2<f64>> = source.iter().map(|p| truth * p).collect();
+        target[3] = Point2::new(100.0, -40.0);
+        let fit = fit_rigid_weighted(&source, &target, &[1.0, 1.0, 1.0, 0.0]).unwrap();
+        let (dt, dr) = pose_error(&fit, &truth);
+        assert!(dt < 1e-9 && dr < 1e-9);
+        assert!(fit_rigid_weighted(&source[..1], &target[..1], &[1.0]).is_none());
+    }
+}

@@ -1,0 +1,1 @@
+//! CARMEN logs (being written).

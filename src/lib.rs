@@ -1,0 +1,31 @@
+//! # cifloc: where am I, from one laser scan
+//!
+//! Global localization of a 2D laser scan in an occupancy-grid map with no initial guess, after
+//! Nakamura & Wakita (T. SICE 51(5), 2015): congruence-transformation-invariant feature (CIF) descriptors
+//! at scan keypoints, matched through triangles of keypoints, refined by descriptor-weighted ICP, checked
+//! against free space, with an exhaustive branch-and-bound correlative search as the fallback.
+//!
+//! ## Conventions
+//! - Units: metres, radians, seconds. Angles counter-clockwise, wrapped to (-pi, pi].
+//! - Frames are named in variables, `b_from_a` maps points of frame `a` into frame `b`:
+//!   `map_from_laser` is the answer the localizer gives.
+//! - A scan follows ROS `sensor_msgs/msg/LaserScan`: beam `i` at `angle_min + i * angle_increment`.
+//!   Ranges that are NaN, infinite, below `range_min` or above `range_max` are invalid beams (no hit).
+//! - Grids follow ROS `nav_msgs/msg/OccupancyGrid`: row 0 at the bottom, -1 unknown, 0 free, 100 occupied.
+//!
+//! ## Layout
+//! [`io`] is the only module that touches files; [`geometry`], [`scan`] and [`map`] hold the types the
+//! stages pass; [`build_map`] ray-casts a corrected log into a grid.
+#![warn(missing_docs)]
+
+pub mod build_map;
+pub mod error;
+pub mod geometry;
+pub mod io;
+pub mod map;
+pub mod scan;
+
+pub use error::{ConfigError, Location, MapError, ReadError, ReadErrorKind, WriteError};
+pub use geometry::Pose2;
+pub use map::OccupancyGrid;
+pub use scan::Scan;

@@ -1,0 +1,469 @@
+//! The occupancy grid and all cell <-> world maths, in one place.
+//!
+//! Cells are stored as in ROS `nav_msgs/msg/OccupancyGrid`: row-major, row 0 at the *bottom* (smallest y
+//! of the grid frame), values -1 (unknown) or 0..=100 (occupancy probability in percent). The grid frame's
+//! origin is the outer corner of cell (0, 0); `map_from_grid` places it in the map frame and may be yawed,
+//! exactly like the `origin: [x, y, yaw]` of a map_server YAML.
+
+use crate::error::MapError;
+use crate::geometry::{pose2, Pose2};
+use nalgebra::Point2;
+
+/// Value of an unknown cell (ROS convention).
+pub const UNKNOWN: i8 = -1;
+/// Value of a free cell.
+pub const FREE: i8 = 0;
+/// Value of an occupied cell.
+pub const OCCUPIED: i8 = 100;
+
+/// The most cells a grid may have (about 2 GB of distance field): protects against absurd headers.
+pub const MAX_CELLS: usize = 400_000_000;
+
+/// What a cell is known to be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CellState {
+    /// Value 0: known free.
+    Free,
+    /// Value 100: known occupied.
+    Occupied,
+    /// Value -1 or anything in between: not known to be either (as AMCL reads it).
+    Unknown,
+}
+
+/// A cell address: column `col` (x direction) and row `row` (y direction, 0 = bottom).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Cell {
+    /// Column index.
+    pub col: usize,
+    /// Row index, 0 at the bottom.
+    pub row: usize,
+}
+
+/// A 2D occupancy grid with its placement in the map frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OccupancyGrid {
+    width: usize,
+    height: usize,
+    resolution_m: f64,
+    map_from_grid: Pose2,
+    cells: Vec<i8>,
+}
+
+impl OccupancyGrid {
+    /// Builds a grid from ROS-ordered cell values (row 0 at the bottom).
+    pub fn new(
+        width: usize,
+        height: usize,
+        resolution_m: f64,
+        map_from_grid: Pose2,
+        cells: Vec<i8>,
+    ) -> Result<Self, MapError> {
+        if !(resolution_m.is_finite() && resolution_m > 0.0) {
+            return Err(MapError::BadResolution(resolution_m));
+        }
+        let count = width.checked_mul(height);
+        if width == 0 || height == 0 || count != Some(cells.len()) {
+            return Err(MapError::BadSize {
+                width,
+                height,
+                cells: cells.len(),
+            });
+        }
+        if cells.len() > MAX_CELLS {
+            return Err(MapError::TooLarge {
+                width,
+                height,
+                limit: MAX_CELLS,
+            });
+        }
+        Ok(Self {
+            width,
+            height,
+            resolution_m,
+            map_from_grid,
+            cells,
+        })
+    }
+
+    /// A grid with every cell set to `value`.
+    pub fn filled(
+        width: usize,
+        height: usize,
+        resolution_m: f64,
+        map_from_grid: Pose2,
+        value: i8,
+    ) -> Result<Self, MapError> {
+        let count = width.checked_mul(height).ok_or(MapError::TooLarge {
+            width,
+            height,
+            limit: MAX_CELLS,
+        })?;
+        if count > MAX_CELLS {
+            return Err(MapError::TooLarge {
+                width,
+                height,
+                limit: MAX_CELLS,
+            });
+        }
+        Self::new(
+            width,
+            height,
+            resolution_m,
+            map_from_grid,
+            vec![value; count],
+        )
+    }
+
+    /// Columns.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    /// Rows.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    /// Cell side [m].
+    pub fn resolution_m(&self) -> f64 {
+        self.resolution_m
+    }
+    /// Pose of the grid's corner (outer corner of cell (0, 0)) in the map frame.
+    pub fn map_from_grid(&self) -> &Pose2 {
+        &self.map_from_grid
+    }
+    /// The cell values, row-major, row 0 at the bottom.
+    pub fn cells(&self) -> &[i8] {
+        &self.cells
+    }
+
+    /// Linear index of a cell.
+    pub fn index(&self, cell: Cell) -> usize {
+        cell.row * self.width + cell.col
+    }
+
+    /// The cell at a linear index.
+    pub fn cell_at(&self, index: usize) -> Cell {
+        Cell {
+            col: index % self.width,
+            row: index / self.width,
+        }
+    }
+
+    /// The value of a cell, or `None` outside the grid.
+    pub fn value(&self, cell: Cell) -> Option<i8> {
+        (cell.col < self.width && cell.row < self.height).then(|| self.cells[self.index(cell)])
+    }
+
+    /// Sets a cell's value; ignored outside the grid.
+    pub fn set(&mut self, cell: Cell, value: i8) {
+        if cell.col < self.width && cell.row < self.height {
+            let i = self.index(cell);
+            self.cells[i] = value;
+        }
+    }
+
+    /// The state of a cell (outside the grid counts as unknown).
+    pub fn state(&self, cell: Cell) -> CellState {
+        Self::classify(self.value(cell).unwrap_or(UNKNOWN))
+    }
+
+    /// How a cell value reads: exactly 0 is free, exactly 100 occupied, the rest unknown (as AMCL does).
+    pub fn classify(value: i8) -> CellState {
+        match value {
+            FREE => CellState::Free,
+            OCCUPIED => CellState::Occupied,
+            _ => CellState::Unknown,
+        }
+    }
+
+    /// A point in the grid frame [m] from a map-frame point.
+    pub fn map_to_grid_frame(&self, p_map: &Point2<f64>) -> Point2<f64> {
+        self.map_from_grid.inverse_transform_point(p_map)
+    }
+
+    /// The cell containing a map-frame point, or `None` outside the grid.
+    pub fn world_to_cell(&self, p_map: &Point2<f64>) -> Option<Cell> {
+        let p = self.map_to_grid_frame(p_map);
+        let col = (p.x / self.resolution_m).floor();
+        let row = (p.y / self.resolution_m).floor();
+        if col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64 {
+            Some(Cell {
+                col: col as usize,
+                row: row as usize,
+            })
+        } else {
+            None
+        }
+    }
+
+    /// Fractional cell coordinates (col, row) of a map-frame point; cell centres are at k + 0.5.
+    pub fn world_to_grid_coords(&self, p_map: &Point2<f64>) -> (f64, f64) {
+        let p = self.map_to_grid_frame(p_map);
+        (p.x / self.resolution_m, p.y / self.resolution_m)
+    }
+
+    /// The map-frame centre of a cell [m].
+    pub fn cell_center(&self, cell: Cell) -> Point2<f64> {
+        let local = Point2::new(
+            (cell.col as f64 + 0.5) * self.resolution_m,
+            (cell.row as f64 + 0.5) * self.resolution_m,
+        );
+        self.map_from_grid * local
+    }
+
+    /// The four map-frame corners of the grid: (0,0), (w,0), (w,h), (0,h) in grid units.
+    pub fn corners(&self) -> [Point2<f64>; 4] {
+        let w = self.width as f64 * self.resolution_m;
+        let h = self.height as f64 * self.resolution_m;
+        [(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)]
+            .map(|(x, y)| self.map_from_grid * Point2::new(x, y))
+    }
+
+    /// Counts of (free, occupied, unknown) cells.
+    pub fn state_counts(&self) -> (usize, usize, usize) {
+        let mut counts = (0, 0, 0);
+        for &v in &self.cells {
+            match Self::classify(v) {
+                CellState::Free => counts.0 += 1,
+                CellState::Occupied => counts.1 += 1,
+                CellState::Unknown => counts.2 += 1,
+            }
+        }
+        counts
+    }
+
+    /// Map-frame centres of all occupied cells.
+    pub fn occupied_points(&self) -> Vec<Point2<f64>> {
+        (0..self.cells.len())
+            .filter(|&i| self.cells[i] == OCCUPIED)
+            .map(|i| self.cell_center(self.cell_at(i)))
+            .collect()
+    }
+
+    /// The Euclidean distance from every cell centre to the nearest occupied cell centre.
+    pub fn distance_field(&self) -> DistanceField {
+        DistanceField::new(self)
+    }
+}
+
+/// Distance [m] from each cell centre to the nearest occupied cell centre, computed exactly with the
+/// two-pass squared Euclidean distance transform of Felzenszwalb & Huttenlocher (2012).
+#[derive(Debug, Clone)]
+pub struct DistanceField {
+    width: usize,
+    height: usize,
+    resolution_m: f64,
+    map_from_grid: Pose2,
+    distances_m: Vec<f32>,
+}
+
+impl DistanceField {
+    fn new(grid: &OccupancyGrid) -> Self {
+        let (w, h) = (grid.width, grid.height);
+        let far = ((w * w + h * h) as f64) + 1.0;
+        let mut squared: Vec<f64> = grid
+            .cells
+            .iter()
+            .map(|&v| if v == OCCUPIED { 0.0 } else { far })
+            .collect();
+        let mut line = vec![0.0; w.max(h)];
+        let mut out = vec![0.0; w.max(h)];
+        let mut scratch = Scratch::new(w.max(h));
+        for row in 0..h {
+            line[..w].copy_from_slice(&squared[row * w..row * w + w]);
+            distance_transform_1d(&line[..w], &mut out[..w], &mut scratch);
+            squared[row * w..row * w + w].copy_from_slice(&out[..w]);
+        }
+        for col in 0..w {
+            for row in 0..h {
+                line[row] = squared[row * w + col];
+            }
+            distance_transform_1d(&line[..h], &mut out[..h], &mut scratch);
+            for row in 0..h {
+                squared[row * w + col] = out[row];
+            }
+        }
+        let any_occupied = grid.cells.contains(&OCCUPIED);
+        let distances_m = squared
+            .iter()
+            .map(|&d2| {
+                if any_occupied {
+                    (d2.sqrt() * grid.resolution_m) as f32
+                } else {
+                    f32::INFINITY
+                }
+            })
+            .collect();
+        Self {
+            width: w,
+            height: h,
+            resolution_m: grid.resolution_m,
+            map_from_grid: grid.map_from_grid,
+            distances_m,
+        }
+    }
+
+    /// Distance [m] at a cell, or `None` outside the grid.
+    pub fn at_cell(&self, cell: Cell) -> Option<f32> {
+        (cell.col < self.width && cell.row < self.height)
+            .then(|| self.distances_m[cell.row * self.width + cell.col])
+    }
+
+    /// Distance [m] at the cell holding a map-frame point, or `None` outside the grid.
+    pub fn at_point(&self, p_map: &Point2<f64>) -> Option<f32> {
+        let p = self.map_from_grid.inverse_transform_point(p_map);
+        let col = (p.x / self.resolution_m).floor();
+        let row = (p.y / self.resolution_m).floor();
+        if col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64 {
+            self.at_cell(Cell {
+                col: col as usize,
+                row: row as usize,
+            })
+        } else {
+            None
+        }
+    }
+
+    /// All distances, row-major, row 0 at the bottom [m].
+    pub fn distances_m(&self) -> &[f32] {
+        &self.distances_m
+    }
+}
+
+struct Scratch {
+    v: Vec<usize>,
+    z: Vec<f64>,
+}
+
+impl Scratch {
+    fn new(n: usize) -> Self {
+        Self {
+            v: vec![0; n],
+            z: vec![0.0; n + 1],
+        }
+    }
+}
+
+/// 1D squared distance transform under the lower envelope of parabolas (Felzenszwalb & Huttenlocher).
+fn distance_transform_1d(f: &[f64], d: &mut [f64], s: &mut Scratch) {
+    let n = f.len();
+    if n == 0 {
+        return;
+    }
+    let (v, z) = (&mut s.v, &mut s.z);
+    let mut k = 0;
+    v[0] = 0;
+    z[0] = f64::NEG_INFINITY;
+    z[1] = f64::INFINITY;
+    for q in 1..n {
+        let qf = q as f64;
+        let mut intersection;
+        loop {
+            let p = v[k] as f64;
+            intersection = ((f[q] + qf * qf) - (f[v[k]] + p * p)) / (2.0 * qf - 2.0 * p);
+            // z[0] is -inf, so this stops at k = 0 at the latest.
+            if intersection <= z[k] {
+                k -= 1;
+            } else {
+                break;
+            }
+        }
+        k += 1;
+        v[k] = q;
+        z[k] = intersection;
+        z[k + 1] = f64::INFINITY;
+    }
+    k = 0;
+    for (q, out) in d.iter_mut().enumerate().take(n) {
+        let qf = q as f64;
+        while z[k + 1] < qf {
+            k += 1;
+        }
+        let p = v[k] as f64;
+        *out = (qf - p) * (qf - p) + f[v[k]];
+    }
+}
+
+/// A grid frame with no rotation whose corner sits at (x, y) [m].
+pub fn axis_aligned_origin(x_m: f64, y_m: f64) -> Pose2 {
+    pose2(x_m, y_m, 0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn cell_world_maths_with_yawed_origin() {
+        // Origin at (1, 2) rotated by 90 degrees: grid +x is map +y, grid +y is map -x.
+        let origin = pose2(1.0, 2.0, std::f64::consts::FRAC_PI_2);
+        let grid = OccupancyGrid::filled(4, 3, 0.5, origin, FREE).unwrap();
+        let c = grid.cell_center(Cell { col: 0, row: 0 });
+        assert!(
+            (c.x - 0.75).abs() < 1e-12 && (c.y - 2.25).abs() < 1e-12,
+            "{c}"
+        );
+        let c = grid.cell_center(Cell { col: 3, row: 2 });
+        // grid-frame centre (1.75, 1.25) -> map (1 - 1.25, 2 + 1.75)
+        assert!(
+            (c.x + 0.25).abs() < 1e-12 && (c.y - 3.75).abs() < 1e-12,
+            "{c}"
+        );
+        let corners = grid.corners();
+        assert!((corners[2] - Point2::new(1.0 - 1.5, 2.0 + 2.0)).norm() < 1e-12);
+        assert_eq!(
+            grid.world_to_cell(&Point2::new(-0.25, 3.75)),
+            Some(Cell { col: 3, row: 2 })
+        );
+        assert_eq!(grid.world_to_cell(&Point2::new(1.1, 2.1)), None);
+        for i in 0..12 {
+            let cell = grid.cell_at(i);
+            assert_eq!(grid.world_to_cell(&grid.cell_center(cell)), Some(cell));
+        }
+    }
+
+    #[test]
+    fn distance_field_matches_brute_force() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (w, h) = (23, 17);
+        let cells: Vec<i8> = (0..w * h)
+            .map(|_| {
+                if rng.random_bool(0.05) {
+                    OCCUPIED
+                } else {
+                    FREE
+                }
+            })
+            .collect();
+        let grid = OccupancyGrid::new(w, h, 0.1, pose2(-3.0, 4.0, 0.3), cells).unwrap();
+        let field = grid.distance_field();
+        let occupied: Vec<Cell> = (0..w * h)
+            .filter(|&i| grid.cells()[i] == OCCUPIED)
+            .map(|i| grid.cell_at(i))
+            .collect();
+        assert!(!occupied.is_empty());
+        for i in 0..w * h {
+            let c = grid.cell_at(i);
+            let brute = occupied
+                .iter()
+                .map(|o| {
+                    let dc = o.col as f64 - c.col as f64;
+                    let dr = o.row as f64 - c.row as f64;
+                    (dc * dc + dr * dr).sqrt() * 0.1
+                })
+                .fold(f64::INFINITY, f64::min);
+            let got = field.at_cell(c).unwrap() as f64;
+            assert!((got - brute).abs() < 1e-5, "cell {c:?}: {got} vs {brute}");
+        }
+        let p = grid.cell_center(occupied[0]);
+        assert_eq!(field.at_point(&p), Some(0.0));
+    }
+
+    #[test]
+    fn bad_sizes_are_errors() {
+        assert!(OccupancyGrid::new(0, 3, 0.05, Pose2::identity(), vec![]).is_err());
+        assert!(OccupancyGrid::new(2, 2, 0.05, Pose2::identity(), vec![0; 3]).is_err());
+        assert!(OccupancyGrid::new(1, 1, -0.05, Pose2::identity(), vec![0]).is_err());
+        assert!(OccupancyGrid::new(1, 1, f64::NAN, Pose2::identity(), vec![0]).is_err());
+    }
+}
