@@ -24,6 +24,7 @@ pub mod geometry;
 pub mod io;
 pub mod map;
 pub mod scan;
+pub mod verify;
 
 pub use error::{ConfigError, Location, MapError, ReadError, ReadErrorKind, WriteError};
 pub use geometry::Pose2;

@@ -3,6 +3,7 @@
 
 pub mod carmen;
 pub mod map_server;
+pub mod png;
 pub mod rosbag;
 
 use crate::geometry::Pose2;

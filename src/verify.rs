@@ -1,0 +1,411 @@
+//! Verification: how well a pose explains a scan, judged against the map, and the decision between
+//! `localized`, `ambiguous` and `not_found`.
+//!
+//! Endpoint agreement alone (what a correlative matcher maximises) cannot tell a pose from its 180-degree
+//! flip in a symmetric room: both put the endpoints on walls. Free space can: at the wrong pose some beams
+//! pass *through* walls of the map, or the laser sits inside a wall or outside the mapped area. So a pose
+//! is scored by the share of endpoints near occupied cells, minus a penalty for beams through walls, and
+//! rejected when the laser is not in free space.
+
+use crate::error::ConfigError;
+use crate::geometry::{angle_diff, heading, Pose2};
+use crate::map::{CellState, DistanceField, OccupancyGrid};
+use crate::scan::Scan;
+use nalgebra::Point2;
+use serde::{Deserialize, Serialize};
+
+/// Settings of verification and of the decision.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VerifyConfig {
+    /// An endpoint within this distance of an occupied cell counts as explained [m].
+    pub hit_distance_m: f64,
+    /// A beam passes through a wall when an occupied cell lies on it more than this before its
+    /// endpoint [m]: covers the wall thickness and pose error.
+    pub through_wall_margin_m: f64,
+    /// Score lost per unit share of beams through walls.
+    pub through_wall_penalty: f64,
+    /// Beams longer than this are not checked for walls on the way [m] (cost, and far walls are thin).
+    pub max_check_range_m: f64,
+    /// Closest allowed distance from the laser to an occupied cell [m].
+    pub min_clearance_m: f64,
+    /// Least score for an answer at all.
+    pub min_score: f64,
+    /// The best must beat the best distinct runner-up by this much to be `localized`.
+    pub min_margin: f64,
+    /// Two poses farther apart than this are distinct hypotheses [m].
+    pub distinct_distance_m: f64,
+    /// Or whose headings differ by more than this [rad].
+    pub distinct_angle_rad: f64,
+}
+
+impl Default for VerifyConfig {
+    fn default() -> Self {
+        Self {
+            hit_distance_m: 0.1,
+            through_wall_margin_m: 0.3,
+            through_wall_penalty: 2.0,
+            max_check_range_m: 30.0,
+            min_clearance_m: 0.1,
+            min_score: 0.6,
+            min_margin: 0.1,
+            distinct_distance_m: 0.5,
+            distinct_angle_rad: 10f64.to_radians(),
+        }
+    }
+}
+
+impl VerifyConfig {
+    /// Checks every field once.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let fields = [
+            ("hit_distance_m", self.hit_distance_m),
+            ("through_wall_margin_m", self.through_wall_margin_m),
+            ("through_wall_penalty", self.through_wall_penalty),
+            ("max_check_range_m", self.max_check_range_m),
+            ("min_clearance_m", self.min_clearance_m),
+            ("min_score", self.min_score),
+            ("min_margin", self.min_margin),
+            ("distinct_distance_m", self.distinct_distance_m),
+            ("distinct_angle_rad", self.distinct_angle_rad),
+        ];
+        for (field, value) in fields {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(ConfigError {
+                    field,
+                    message: format!("must be a finite number >= 0, got {value}"),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// How well one pose explains one scan.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PoseScore {
+    /// Share of valid endpoints within `hit_distance_m` of an occupied cell.
+    pub hit_fraction: f64,
+    /// Share of checked beams that pass through an occupied cell before their endpoint.
+    pub through_wall_fraction: f64,
+    /// Whether the laser stands in free space, clear of walls, inside the map.
+    pub laser_in_free_space: bool,
+    /// `hit_fraction - penalty * through_wall_fraction`, or 0 when the laser is not in free space.
+    pub score: f64,
+}
+
+/// The map side of verification, built once per map.
+#[derive(Debug, Clone)]
+pub struct Verifier {
+    grid: OccupancyGrid,
+    distances: DistanceField,
+    config: VerifyConfig,
+}
+
+impl Verifier {
+    /// Precomputes the distance field of `grid`.
+    pub fn new(grid: &OccupancyGrid, config: VerifyConfig) -> Result<Self, ConfigError> {
+        config.validate()?;
+        Ok(Self {
+            grid: grid.clone(),
+            distances: grid.distance_field(),
+            config,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &VerifyConfig {
+        &self.config
+    }
+
+    /// The distance field [m] to the nearest occupied cell.
+    pub fn distances(&self) -> &DistanceField {
+        &self.distances
+    }
+
+    /// Scores `map_from_laser` for `scan`.
+    pub fn score(&self, scan: &Scan, map_from_laser: &Pose2) -> PoseScore {
+        let c = &self.config;
+        let laser = Point2::from(map_from_laser.translation.vector);
+        let laser_in_free_space = self.in_free_space(&laser)
+            && self
+                .distances
+                .at_point(&laser)
+                .is_some_and(|d| d as f64 >= c.min_clearance_m);
+        let (mut valid, mut hits, mut checked, mut through) = (0usize, 0usize, 0usize, 0usize);
+        let step_min = 0.5 * self.grid.resolution_m();
+        for i in 0..scan.len() {
+            let Some(r) = scan.valid_range(i) else {
+                continue;
+            };
+            valid += 1;
+            let a = scan.beam_angle(i) + heading(map_from_laser);
+            let direction = nalgebra::Vector2::new(a.cos(), a.sin());
+            let end = laser + direction * r;
+            if self
+                .distances
+                .at_point(&end)
+                .is_some_and(|d| d as f64 <= c.hit_distance_m)
+            {
+                hits += 1;
+            }
+            if r > c.max_check_range_m || r <= c.through_wall_margin_m {
+                continue;
+            }
+            checked += 1;
+            // Sphere tracing on the distance field: a step of (distance - one cell) cannot jump over an
+            // occupied cell, so the march is exact to a cell and takes few steps in open space.
+            let stop = r - c.through_wall_margin_m;
+            let mut t = 0.0;
+            while t < stop {
+                match self.distances.at_point(&(laser + direction * t)) {
+                    Some(d) if d == 0.0 => {
+                        through += 1;
+                        break;
+                    }
+                    Some(d) => t += (d as f64 - self.grid.resolution_m()).max(step_min),
+                    None => break,
+                }
+            }
+        }
+        if valid == 0 {
+            return PoseScore {
+                hit_fraction: 0.0,
+                through_wall_fraction: 0.0,
+                laser_in_free_space,
+                score: 0.0,
+            };
+        }
+        let hit_fraction = hits as f64 / valid as f64;
+        let through_wall_fraction = through as f64 / checked.max(1) as f64;
+        let score = if laser_in_free_space {
+            (hit_fraction - c.through_wall_penalty * through_wall_fraction).max(0.0)
+        } else {
+            0.0
+        };
+        PoseScore {
+            hit_fraction,
+            through_wall_fraction,
+            laser_in_free_space,
+            score,
+        }
+    }
+
+    /// Whether a point is in mapped free space: a free cell, or an unknown one with a free cell at most
+    /// two cells away (a doorway whose evidence cancelled out), never an occupied one.
+    pub fn in_free_space(&self, p_map: &Point2<f64>) -> bool {
+        let Some(cell) = self.grid.world_to_cell(p_map) else {
+            return false;
+        };
+        match self.grid.state(cell) {
+            CellState::Free => true,
+            CellState::Occupied => false,
+            CellState::Unknown => (-2i64..=2).any(|dr| {
+                (-2i64..=2).any(|dc| {
+                    let (col, row) = (cell.col as i64 + dc, cell.row as i64 + dr);
+                    col >= 0
+                        && row >= 0
+                        && self.grid.state(crate::map::Cell {
+                            col: col as usize,
+                            row: row as usize,
+                        }) == CellState::Free
+                })
+            }),
+        }
+    }
+
+    /// Whether two poses are distinct hypotheses (not the same answer twice).
+    pub fn distinct(&self, a: &Pose2, b: &Pose2) -> bool {
+        (a.translation.vector - b.translation.vector).norm() > self.config.distinct_distance_m
+            || angle_diff(heading(a), heading(b)).abs() > self.config.distinct_angle_rad
+    }
+
+    /// Decides from scored poses: the best, its best distinct runner-up, and the status.
+    pub fn decide(&self, scored: &[(Pose2, PoseScore)]) -> Decision {
+        let mut order: Vec<usize> = (0..scored.len()).collect();
+        order.sort_by(|&i, &j| scored[j].1.score.total_cmp(&scored[i].1.score));
+        let Some(&best) = order.first() else {
+            return Decision {
+                status: Status::NotFound,
+                best: None,
+                runner_up: None,
+            };
+        };
+        let runner_up = order
+            .iter()
+            .skip(1)
+            .copied()
+            .find(|&i| self.distinct(&scored[i].0, &scored[best].0));
+        let best_score = scored[best].1.score;
+        let runner_score = runner_up.map_or(0.0, |i| scored[i].1.score);
+        let status = if best_score < self.config.min_score {
+            Status::NotFound
+        } else if best_score - runner_score < self.config.min_margin {
+            Status::Ambiguous
+        } else {
+            Status::Localized
+        };
+        Decision {
+            status,
+            best: Some(best),
+            runner_up,
+        }
+    }
+}
+
+/// The outcome of a localization.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    /// One pose explains the scan clearly better than any other.
+    Localized,
+    /// Distinct poses explain it about equally well (a corridor, a repeated room).
+    Ambiguous,
+    /// No pose explains it well enough.
+    NotFound,
+}
+
+impl Status {
+    /// The EVAL.md spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Status::Localized => "localized",
+            Status::Ambiguous => "ambiguous",
+            Status::NotFound => "not_found",
+        }
+    }
+}
+
+/// The decision over a set of scored poses, by index into that set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Decision {
+    /// The status.
+    pub status: Status,
+    /// Index of the best pose, if any.
+    pub best: Option<usize>,
+    /// Index of the best pose distinct from it, if any.
+    pub runner_up: Option<usize>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose2;
+    use crate::map::{Cell, FREE, OCCUPIED, UNKNOWN};
+
+    /// A 10 x 4 m room (walls one cell thick) with a short stub wall inside near one end, so it is not
+    /// symmetric; unknown outside.
+    fn room() -> OccupancyGrid {
+        let res = 0.05;
+        let (w, h) = (220, 100);
+        let mut grid = OccupancyGrid::filled(w, h, res, pose2(-1.0, -1.0, 0.0), UNKNOWN).unwrap();
+        for row in 0..h {
+            for col in 0..w {
+                let p = grid.cell_center(Cell { col, row });
+                let inside = p.x > 0.0 && p.x < 10.0 && p.y > 0.0 && p.y < 4.0;
+                let wall = (p.x.abs() < 0.03 || (p.x - 10.0).abs() < 0.03)
+                    && (-0.03..4.03).contains(&p.y)
+                    || (p.y.abs() < 0.03 || (p.y - 4.0).abs() < 0.03)
+                        && (-0.03..10.03).contains(&p.x)
+                    || ((p.x - 8.0).abs() < 0.03 && p.y < 1.5 && p.y > 0.0);
+                if wall {
+                    grid.set(Cell { col, row }, OCCUPIED);
+                } else if inside {
+                    grid.set(Cell { col, row }, FREE);
+                }
+            }
+        }
+        grid
+    }
+
+    /// Ray casts a 360-beam scan in `grid` from `map_from_laser` by marching.
+    fn simulate(grid: &OccupancyGrid, map_from_laser: &Pose2) -> Scan {
+        let n = 360;
+        let inc = 2.0 * std::f64::consts::PI / n as f64;
+        let laser = Point2::from(map_from_laser.translation.vector);
+        let ranges = (0..n)
+            .map(|i| {
+                let a = -std::f64::consts::PI + i as f64 * inc + heading(map_from_laser);
+                let mut t = 0.0;
+                while t < 20.0 {
+                    let p = laser + nalgebra::Vector2::new(a.cos(), a.sin()) * t;
+                    if grid
+                        .world_to_cell(&p)
+                        .is_some_and(|c| grid.state(c) == CellState::Occupied)
+                    {
+                        return t as f32;
+                    }
+                    t += 0.01;
+                }
+                f32::INFINITY
+            })
+            .collect();
+        Scan {
+            stamp_s: 0.0,
+            angle_min_rad: -std::f64::consts::PI,
+            angle_increment_rad: inc,
+            range_min_m: 0.1,
+            range_max_m: 30.0,
+            ranges_m: ranges,
+        }
+    }
+
+    #[test]
+    fn the_true_pose_beats_its_flip_through_free_space() {
+        let grid = room();
+        let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
+        let truth = pose2(6.5, 2.2, 0.3);
+        let scan = simulate(&grid, &truth);
+        let good = verifier.score(&scan, &truth);
+        assert!(good.laser_in_free_space);
+        assert!(good.hit_fraction > 0.95, "{good:?}");
+        assert!(good.through_wall_fraction < 0.01, "{good:?}");
+        // The 180-degree flip about the room centre puts most endpoints on walls too, but the stub wall's
+        // beams now cross the far wall.
+        let flip = pose2(10.0 - 6.5, 4.0 - 2.2, 0.3 + std::f64::consts::PI);
+        let bad = verifier.score(&scan, &flip);
+        assert!(bad.through_wall_fraction > 0.0, "{bad:?}");
+        assert!(bad.score < good.score - 0.1, "{bad:?} vs {good:?}");
+        // Outside the room or inside a wall is never a pose.
+        assert!(
+            !verifier
+                .score(&scan, &pose2(-0.5, 2.0, 0.0))
+                .laser_in_free_space
+        );
+        assert!(
+            !verifier
+                .score(&scan, &pose2(0.0, 2.0, 0.0))
+                .laser_in_free_space
+        );
+        assert_eq!(verifier.score(&scan, &pose2(0.0, 2.0, 0.0)).score, 0.0);
+    }
+
+    #[test]
+    fn decision_abstains_when_the_runner_up_is_as_good() {
+        let grid = room();
+        let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
+        let s = |score: f64| PoseScore {
+            hit_fraction: score,
+            through_wall_fraction: 0.0,
+            laser_in_free_space: true,
+            score,
+        };
+        let a = pose2(2.0, 2.0, 0.0);
+        let near_a = pose2(2.1, 2.0, 0.02);
+        let far = pose2(7.0, 2.0, 0.0);
+        // The same answer twice is not a runner-up.
+        let d = verifier.decide(&[(a, s(0.9)), (near_a, s(0.89)), (far, s(0.5))]);
+        assert_eq!(
+            (d.status, d.best, d.runner_up),
+            (Status::Localized, Some(0), Some(2))
+        );
+        let d = verifier.decide(&[(far, s(0.85)), (a, s(0.9))]);
+        assert_eq!(
+            (d.status, d.best, d.runner_up),
+            (Status::Ambiguous, Some(1), Some(0))
+        );
+        let d = verifier.decide(&[(a, s(0.3))]);
+        assert_eq!(d.status, Status::NotFound);
+        assert_eq!(verifier.decide(&[]).status, Status::NotFound);
+    }
+}
