@@ -159,7 +159,7 @@ impl Verifier {
             let mut t = 0.0;
             while t < stop {
                 match self.distances.at_point(&(laser + direction * t)) {
-                    Some(d) if d == 0.0 => {
+                    Some(0.0) => {
                         through += 1;
                         break;
                     }
