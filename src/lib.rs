@@ -21,6 +21,7 @@
 pub mod build_map;
 pub mod error;
 pub mod geometry;
+pub mod icp;
 pub mod io;
 pub mod map;
 pub mod scan;

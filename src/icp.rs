@@ -1,0 +1,547 @@
+//! Weighted ICP: refines a pose hypothesis `map_from_laser` against the map's occupied cells.
+//!
+//! Dense scan endpoints pull towards the nearest occupied point along its normal (point-to-line, which
+//! lets a scan slide along a wall instead of snagging on its cells), with a Cauchy robust kernel.
+//! Keypoints that carry a CIF descriptor pull point-to-point towards the nearest map keypoint, weighted
+//! as in the paper by w = 1/C, C the squared distance between the two descriptors (Nakamura & Wakita,
+//! Sec. 3.5), so corners whose neighbourhoods agree dominate. Gauss-Newton on (x, y, theta); the
+//! covariance comes from the final Hessian, scaled by the residual variance (Censi 2007 uses the same
+//! first-order estimate for ICP).
+
+use crate::error::ConfigError;
+use crate::geometry::{pose2, Pose2};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{Matrix3, Point2, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Settings of the ICP stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IcpConfig {
+    /// Most Gauss-Newton iterations.
+    pub max_iterations: usize,
+    /// Correspondences farther than this are dropped in the first iteration [m].
+    pub initial_max_distance_m: f64,
+    /// ... shrinking geometrically to this by the last iterations [m].
+    pub final_max_distance_m: f64,
+    /// Factor applied to the correspondence distance each iteration.
+    pub distance_decay: f64,
+    /// Scale of the Cauchy kernel [m].
+    pub kernel_scale_m: f64,
+    /// Residuals below this count as inliers in the result [m].
+    pub inlier_distance_m: f64,
+    /// Neighbours within this radius estimate a map point's normal [m].
+    pub normal_radius_m: f64,
+    /// Scan keypoints look for a map keypoint within this radius [m].
+    pub feature_radius_m: f64,
+    /// Weight of a keypoint pair relative to a dense point, per unit of 1/C.
+    pub feature_gain: f64,
+    /// 1/C is capped here so identical descriptors (C = 0) do not take over.
+    pub max_inverse_descriptor_distance: f64,
+    /// Stop when an update moves less than this [m] ...
+    pub converged_translation_m: f64,
+    /// ... and turns less than this [rad].
+    pub converged_rotation_rad: f64,
+    /// Fewer dense correspondences than this is a failure.
+    pub min_correspondences: usize,
+}
+
+impl Default for IcpConfig {
+    fn default() -> Self {
+        Self {
+            max_iterations: 30,
+            initial_max_distance_m: 1.0,
+            final_max_distance_m: 0.25,
+            distance_decay: 0.75,
+            kernel_scale_m: 0.1,
+            inlier_distance_m: 0.1,
+            normal_radius_m: 0.2,
+            feature_radius_m: 0.5,
+            feature_gain: 0.05,
+            max_inverse_descriptor_distance: 100.0,
+            converged_translation_m: 1e-4,
+            converged_rotation_rad: 1e-4,
+            min_correspondences: 10,
+        }
+    }
+}
+
+impl IcpConfig {
+    /// Checks every field once.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let positive = [
+            ("initial_max_distance_m", self.initial_max_distance_m),
+            ("final_max_distance_m", self.final_max_distance_m),
+            ("kernel_scale_m", self.kernel_scale_m),
+            ("inlier_distance_m", self.inlier_distance_m),
+            ("normal_radius_m", self.normal_radius_m),
+            ("feature_radius_m", self.feature_radius_m),
+            (
+                "max_inverse_descriptor_distance",
+                self.max_inverse_descriptor_distance,
+            ),
+            ("converged_translation_m", self.converged_translation_m),
+            ("converged_rotation_rad", self.converged_rotation_rad),
+        ];
+        for (field, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ConfigError {
+                    field,
+                    message: format!("must be a positive number, got {value}"),
+                });
+            }
+        }
+        if !(self.distance_decay > 0.0 && self.distance_decay <= 1.0) {
+            return Err(ConfigError {
+                field: "distance_decay",
+                message: format!("must lie in (0, 1], got {}", self.distance_decay),
+            });
+        }
+        if !(self.feature_gain.is_finite() && self.feature_gain >= 0.0) {
+            return Err(ConfigError {
+                field: "feature_gain",
+                message: format!("must be 0 or more, got {}", self.feature_gain),
+            });
+        }
+        if self.max_iterations == 0 {
+            return Err(ConfigError {
+                field: "max_iterations",
+                message: "must be at least 1".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A point with a descriptor: a keypoint of the map (map frame) or of a scan (laser frame).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Feature {
+    /// Position [m].
+    pub position: Point2<f64>,
+    /// Its descriptor (any fixed length; CIF uses 32 values).
+    pub descriptor: Vec<f64>,
+}
+
+/// The map side of ICP, built once per map: k-d trees over occupied points and over map keypoints.
+pub struct IcpMap {
+    points: Vec<Point2<f64>>,
+    normals: Vec<Option<Vector2<f64>>>,
+    tree: ImmutableKdTree<f64, 2>,
+    features: Vec<Feature>,
+    feature_tree: Option<ImmutableKdTree<f64, 2>>,
+    config: IcpConfig,
+}
+
+impl std::fmt::Debug for IcpMap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IcpMap")
+            .field("points", &self.points.len())
+            .field("features", &self.features.len())
+            .finish()
+    }
+}
+
+/// The outcome of one refinement.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IcpResult {
+    /// The refined `map_from_laser`.
+    pub map_from_laser: Pose2,
+    /// Whether the updates became negligible before `max_iterations`.
+    pub converged: bool,
+    /// Iterations run.
+    pub iterations: usize,
+    /// Dense correspondences in the last iteration.
+    pub correspondences: usize,
+    /// Share of the scan points whose residual is below `inlier_distance_m` at the end.
+    pub inlier_fraction: f64,
+    /// Root-mean-square dense residual at the end [m].
+    pub rmse_m: f64,
+    /// Keypoint pairs used in the last iteration.
+    pub feature_pairs: usize,
+    /// The Gauss-Newton Hessian (J^T W J) at the end, in (x [m], y [m], theta [rad]).
+    pub hessian: Matrix3<f64>,
+    /// First-order covariance of (x, y, theta): residual variance times the inverse Hessian; `None`
+    /// when the Hessian is singular (a featureless corridor leaves a direction unconstrained).
+    pub covariance: Option<Matrix3<f64>>,
+}
+
+impl IcpMap {
+    /// Indexes the occupied points of a map (e.g. `OccupancyGrid::occupied_points`) and its keypoints.
+    pub fn new(
+        points: Vec<Point2<f64>>,
+        features: Vec<Feature>,
+        config: IcpConfig,
+    ) -> Result<Self, ConfigError> {
+        config.validate()?;
+        let coords: Vec<[f64; 2]> = points.iter().map(|p| [p.x, p.y]).collect();
+        let tree = ImmutableKdTree::new_from_slice(&coords);
+        let r2 = config.normal_radius_m * config.normal_radius_m;
+        // Normal of each map point from the principal axes of its neighbours: the eigenvector of the
+        // smallest eigenvalue, kept only where the neighbours form a line.
+        let normals = points
+            .iter()
+            .map(|p| {
+                let neighbours = tree.within_unsorted::<SquaredEuclidean>(&[p.x, p.y], r2);
+                if neighbours.len() < 3 {
+                    return None;
+                }
+                let n = neighbours.len() as f64;
+                let mean = neighbours.iter().fold(Vector2::zeros(), |acc, nb| {
+                    acc + points[nb.item as usize].coords
+                }) / n;
+                let mut cov = nalgebra::Matrix2::zeros();
+                for nb in &neighbours {
+                    let d = points[nb.item as usize].coords - mean;
+                    cov += d * d.transpose();
+                }
+                let eig = cov.symmetric_eigen();
+                let (small, large) = if eig.eigenvalues[0] < eig.eigenvalues[1] {
+                    (0, 1)
+                } else {
+                    (1, 0)
+                };
+                (eig.eigenvalues[small] < 0.2 * eig.eigenvalues[large])
+                    .then(|| eig.eigenvectors.column(small).into_owned().normalize())
+            })
+            .collect();
+        let feature_tree = (!features.is_empty()).then(|| {
+            let coords: Vec<[f64; 2]> = features
+                .iter()
+                .map(|f| [f.position.x, f.position.y])
+                .collect();
+            ImmutableKdTree::new_from_slice(&coords)
+        });
+        Ok(Self {
+            points,
+            normals,
+            tree,
+            features,
+            feature_tree,
+            config,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &IcpConfig {
+        &self.config
+    }
+
+    /// Number of map points indexed.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True when the map has no occupied point.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Refines `initial` (`map_from_laser`) for scan points `scan_points` (laser frame) and scan keypoints
+    /// `scan_features` (laser frame, may be empty). `None` when too few correspondences are found.
+    pub fn refine(
+        &self,
+        scan_points: &[Point2<f64>],
+        scan_features: &[Feature],
+        initial: &Pose2,
+    ) -> Option<IcpResult> {
+        let c = &self.config;
+        if self.points.is_empty() {
+            return None;
+        }
+        let mut x = Vector3::new(
+            initial.translation.x,
+            initial.translation.y,
+            initial.rotation.angle(),
+        );
+        let mut max_distance = c.initial_max_distance_m;
+        let mut converged = false;
+        let mut iterations = 0;
+        let mut last = None;
+        for _ in 0..c.max_iterations {
+            iterations += 1;
+            let step = self.linearize(scan_points, scan_features, &x, max_distance);
+            if step.correspondences < c.min_correspondences {
+                return None;
+            }
+            let dx = match step.hessian.cholesky() {
+                Some(ch) => ch.solve(&(-step.gradient)),
+                None => {
+                    // Rank-deficient (a corridor): damp like Levenberg-Marquardt.
+                    let damped =
+                        step.hessian + Matrix3::identity() * 1e-6 * (1.0 + step.hessian.trace());
+                    damped.cholesky()?.solve(&(-step.gradient))
+                }
+            };
+            x += dx;
+            last = Some(step);
+            max_distance = (max_distance * c.distance_decay).max(c.final_max_distance_m);
+            if dx.xy().norm() < c.converged_translation_m && dx.z.abs() < c.converged_rotation_rad {
+                converged = true;
+                break;
+            }
+        }
+        // Final statistics at the refined pose.
+        let end = self.linearize(
+            scan_points,
+            scan_features,
+            &x,
+            c.final_max_distance_m.max(max_distance),
+        );
+        let last = if end.correspondences >= c.min_correspondences {
+            end
+        } else {
+            last?
+        };
+        let dof = (last.residual_count as f64 - 3.0).max(1.0);
+        let variance = last.weighted_squared_residuals / dof;
+        let covariance = last
+            .hessian
+            .try_inverse()
+            .filter(|_| last.hessian.determinant() > 1e-12)
+            .map(|inv| inv * variance);
+        Some(IcpResult {
+            map_from_laser: pose2(x.x, x.y, x.z),
+            converged,
+            iterations,
+            correspondences: last.correspondences,
+            inlier_fraction: last.inliers as f64 / scan_points.len().max(1) as f64,
+            rmse_m: (last.squared_residuals / last.correspondences.max(1) as f64).sqrt(),
+            feature_pairs: last.feature_pairs,
+            hessian: last.hessian,
+            covariance,
+        })
+    }
+
+    fn linearize(
+        &self,
+        scan_points: &[Point2<f64>],
+        scan_features: &[Feature],
+        x: &Vector3<f64>,
+        max_distance: f64,
+    ) -> Linearization {
+        let c = &self.config;
+        let (sin, cos) = x.z.sin_cos();
+        let transform =
+            |p: &Point2<f64>| Point2::new(cos * p.x - sin * p.y + x.x, sin * p.x + cos * p.y + x.y);
+        let mut out = Linearization::default();
+        let max_d2 = max_distance * max_distance;
+        let add = |residual: f64, jacobian: Vector3<f64>, weight: f64, out: &mut Linearization| {
+            out.hessian += jacobian * jacobian.transpose() * weight;
+            out.gradient += jacobian * (residual * weight);
+            out.weighted_squared_residuals += weight * residual * residual;
+            out.residual_count += 1;
+        };
+        for p in scan_points {
+            let q = transform(p);
+            let nearest = self.tree.nearest_one::<SquaredEuclidean>(&[q.x, q.y]);
+            if nearest.distance > max_d2 {
+                continue;
+            }
+            let target = self.points[nearest.item as usize];
+            let error = q - target;
+            // d(R p)/d theta = (-(R p)_y, (R p)_x)
+            let rp = Vector2::new(q.x - x.x, q.y - x.y);
+            let d_theta = Vector2::new(-rp.y, rp.x);
+            out.correspondences += 1;
+            let distance = error.norm();
+            out.squared_residuals += distance * distance;
+            if distance < c.inlier_distance_m {
+                out.inliers += 1;
+            }
+            match self.normals[nearest.item as usize] {
+                Some(n) => {
+                    let r = n.dot(&error);
+                    let w = cauchy(r, c.kernel_scale_m);
+                    add(r, Vector3::new(n.x, n.y, n.dot(&d_theta)), w, &mut out);
+                }
+                None => {
+                    let w = cauchy(distance, c.kernel_scale_m);
+                    add(error.x, Vector3::new(1.0, 0.0, d_theta.x), w, &mut out);
+                    add(error.y, Vector3::new(0.0, 1.0, d_theta.y), w, &mut out);
+                }
+            }
+        }
+        if let (Some(tree), true) = (&self.feature_tree, c.feature_gain > 0.0) {
+            let r2 = c.feature_radius_m * c.feature_radius_m;
+            for f in scan_features {
+                let q = transform(&f.position);
+                let nearest = tree.nearest_one::<SquaredEuclidean>(&[q.x, q.y]);
+                if nearest.distance > r2 {
+                    continue;
+                }
+                let target = &self.features[nearest.item as usize];
+                if target.descriptor.len() != f.descriptor.len() {
+                    continue;
+                }
+                // Paper: w = 1/C with C the squared descriptor distance.
+                let descriptor_distance: f64 = target
+                    .descriptor
+                    .iter()
+                    .zip(&f.descriptor)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum();
+                let inverse =
+                    (1.0 / descriptor_distance.max(1e-12)).min(c.max_inverse_descriptor_distance);
+                let error = q - target.position;
+                let w = c.feature_gain * inverse * cauchy(error.norm(), c.kernel_scale_m * 2.0);
+                let rp = Vector2::new(q.x - x.x, q.y - x.y);
+                add(error.x, Vector3::new(1.0, 0.0, -rp.y), w, &mut out);
+                add(error.y, Vector3::new(0.0, 1.0, rp.x), w, &mut out);
+                out.feature_pairs += 1;
+            }
+        }
+        out
+    }
+}
+
+/// Cauchy kernel weight for residual `r` at scale `s`.
+fn cauchy(r: f64, s: f64) -> f64 {
+    1.0 / (1.0 + (r / s) * (r / s))
+}
+
+#[derive(Default)]
+struct Linearization {
+    hessian: Matrix3<f64>,
+    gradient: Vector3<f64>,
+    correspondences: usize,
+    inliers: usize,
+    feature_pairs: usize,
+    residual_count: usize,
+    squared_residuals: f64,
+    weighted_squared_residuals: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose_error;
+    use rand::{Rng, SeedableRng};
+
+    /// Points every 5 cm on the walls of an L-shaped room with a pillar: not symmetric.
+    fn walls() -> Vec<Point2<f64>> {
+        let segments = [
+            ((0.0, 0.0), (8.0, 0.0)),
+            ((8.0, 0.0), (8.0, 3.0)),
+            ((8.0, 3.0), (4.0, 3.0)),
+            ((4.0, 3.0), (4.0, 6.0)),
+            ((4.0, 6.0), (0.0, 6.0)),
+            ((0.0, 6.0), (0.0, 0.0)),
+            ((2.0, 2.0), (2.5, 2.0)),
+            ((2.5, 2.0), (2.5, 2.5)),
+        ];
+        let mut points = Vec::new();
+        for ((x0, y0), (x1, y1)) in segments {
+            let n = ((x1 - x0).hypot(y1 - y0) / 0.05_f64).round() as usize;
+            for i in 0..n {
+                let t = i as f64 / n as f64;
+                points.push(Point2::new(x0 + t * (x1 - x0), y0 + t * (y1 - y0)));
+            }
+        }
+        points
+    }
+
+    #[test]
+    fn converges_from_perturbed_starts() {
+        let map_points = walls();
+        let icp = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
+        let truth = pose2(3.0, 1.5, 0.7);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        // The scan: every third wall point seen from the true pose, with 1 cm noise, in the laser frame.
+        let scan: Vec<Point2<f64>> = map_points
+            .iter()
+            .step_by(3)
+            .map(|p| {
+                let noisy =
+                    p + Vector2::new(rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01));
+                truth.inverse_transform_point(&noisy)
+            })
+            .collect();
+        for _ in 0..10 {
+            let start = pose2(
+                truth.translation.x + rng.random_range(-0.3..0.3),
+                truth.translation.y + rng.random_range(-0.3..0.3),
+                truth.rotation.angle() + rng.random_range(-0.08..0.08),
+            );
+            let result = icp.refine(&scan, &[], &start).unwrap();
+            let (dt, dr) = pose_error(&result.map_from_laser, &truth);
+            assert!(dt < 0.02 && dr < 0.005, "from {start:?}: {dt} m {dr} rad");
+            assert!(result.inlier_fraction > 0.9, "{result:?}");
+            let cov = result.covariance.unwrap();
+            assert!(cov[(0, 0)] > 0.0 && cov[(0, 0)] < 1e-3, "{cov}");
+        }
+    }
+
+    #[test]
+    fn a_corridor_leaves_one_direction_unconstrained() {
+        // Two parallel walls along x: nothing fixes x.
+        let mut map_points = Vec::new();
+        for i in 0..400 {
+            let x = i as f64 * 0.05;
+            map_points.push(Point2::new(x, 0.0));
+            map_points.push(Point2::new(x, 2.0));
+        }
+        let icp = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
+        let truth = pose2(10.0, 1.0, 0.0);
+        let scan: Vec<Point2<f64>> = map_points
+            .iter()
+            .filter(|p| (p.x - 10.0).abs() < 4.0)
+            .map(|p| truth.inverse_transform_point(p))
+            .collect();
+        let result = icp.refine(&scan, &[], &pose2(10.2, 1.1, 0.02)).unwrap();
+        let h = result.hessian;
+        // Curvature along x is tiny compared with y.
+        assert!(h[(0, 0)] < 1e-3 * h[(1, 1)], "{h}");
+        assert!((result.map_from_laser.translation.y - 1.0).abs() < 0.01);
+    }
+
+    #[test]
+    fn matched_descriptors_pull_keypoints_together() {
+        let map_points = walls();
+        let corners = [
+            Point2::new(8.0, 3.0),
+            Point2::new(4.0, 3.0),
+            Point2::new(2.5, 2.0),
+        ];
+        let features: Vec<Feature> = corners
+            .iter()
+            .enumerate()
+            .map(|(i, p)| Feature {
+                position: *p,
+                descriptor: vec![i as f64, 1.0, 0.5],
+            })
+            .collect();
+        let truth = pose2(3.0, 1.5, 0.7);
+        let scan_features: Vec<Feature> = features
+            .iter()
+            .map(|f| Feature {
+                position: truth.inverse_transform_point(&f.position),
+                descriptor: f.descriptor.iter().map(|v| v + 0.01).collect(),
+            })
+            .collect();
+        let scan: Vec<Point2<f64>> = map_points
+            .iter()
+            .step_by(4)
+            .map(|p| truth.inverse_transform_point(p))
+            .collect();
+        let config = IcpConfig {
+            feature_gain: 1.0,
+            ..IcpConfig::default()
+        };
+        let icp = IcpMap::new(map_points, features, config).unwrap();
+        let result = icp
+            .refine(&scan, &scan_features, &pose2(3.2, 1.35, 0.65))
+            .unwrap();
+        assert_eq!(result.feature_pairs, 3);
+        let (dt, dr) = pose_error(&result.map_from_laser, &truth);
+        assert!(dt < 0.01 && dr < 0.003, "{dt} {dr}");
+    }
+
+    #[test]
+    fn too_few_correspondences_is_none() {
+        let icp = IcpMap::new(walls(), vec![], IcpConfig::default()).unwrap();
+        let far = vec![Point2::new(100.0, 100.0); 50];
+        assert!(icp.refine(&far, &[], &Pose2::identity()).is_none());
+        let empty = IcpMap::new(vec![], vec![], IcpConfig::default()).unwrap();
+        assert!(empty.refine(&walls(), &[], &Pose2::identity()).is_none());
+    }
+}
