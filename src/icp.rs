@@ -419,7 +419,7 @@ mod tests {
 
     /// Points every 5 cm on the walls of an L-shaped room with a pillar: not symmetric.
     fn walls() -> Vec<Point2<f64>> {
-        let segments = [
+        let segments: [((f64, f64), (f64, f64)); 8] = [
             ((0.0, 0.0), (8.0, 0.0)),
             ((8.0, 0.0), (8.0, 3.0)),
             ((8.0, 3.0), (4.0, 3.0)),
