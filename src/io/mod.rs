@@ -5,6 +5,7 @@ pub mod carmen;
 pub mod map_server;
 pub mod png;
 pub mod rosbag;
+pub mod rosbag_writer;
 
 use crate::geometry::Pose2;
 use crate::scan::Scan;
