@@ -92,7 +92,7 @@ impl CdrWriter {
         }
     }
     fn align(&mut self, n: usize) {
-        while (self.bytes.len() - 4) % n != 0 {
+        while !(self.bytes.len() - 4).is_multiple_of(n) {
             self.bytes.push(0);
         }
     }
