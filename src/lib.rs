@@ -19,10 +19,13 @@
 #![warn(missing_docs)]
 
 pub mod build_map;
+pub mod cif;
 pub mod error;
 pub mod geometry;
 pub mod io;
+pub mod keypoints;
 pub mod map;
+pub mod resample;
 pub mod scan;
 
 pub use error::{ConfigError, Location, MapError, ReadError, ReadErrorKind, WriteError};

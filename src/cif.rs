@@ -1,0 +1,357 @@
+//! Stage 3 of the CIF fast path: keypoints -> CIF descriptors (Congruence-transformation Invariant Features).
+//!
+//! Paper, Sec. 3.2, Figs. 3(b), 4 and 5. The OCR'd text keeps the structure but loses the details; this is
+//! the reconstruction, chosen so that the invariance the name promises holds exactly:
+//!
+//! - **Frame.** Every angle is measured in the keypoint's own frame `Sigma_p`, whose x axis is the keypoint
+//!   direction ([`Keypoint::direction_rad`], the arm bisector). A rigid motion of the scan moves `p` and turns
+//!   its direction and every segment by the same angle, so the relative angles, hence the descriptor, do not
+//!   change (up to floating point). Nothing depends on the laser frame or on the beam angles.
+//! - **Neighbourhood.** `neighbor(p, M)` = the resampled points with index within `M` of the keypoint in its
+//!   own polyline (truncated at the ends of an open polyline, wrapping on a closed one). Indices rather than
+//!   radii because the paper counts neighbours (`M = 20` points, i.e. 2 m of contour each side at 0.1 m).
+//!   Neighbourhoods never cross a polyline break: what lies across a gap depends on the viewpoint.
+//! - **Two histograms per scale**, as the paper's `h = (H_SP[1..8], H_SD[1..8])` says:
+//!   `H_SP` (Fig. 4) of the directions of the segments *from `p` to each neighbour* `p_i` (`SP_i`),
+//!   `H_SD` (Fig. 5) of the directions of the *segments between consecutive neighbours* `p_i -> p_{i+1}` (`SD_i`,
+//!   taken in polyline order, which is counter-clockwise around the sensor for every scan, see
+//!   [`crate::resample`]). `H_SP` says where the contour is, `H_SD` which way it runs; points before and after `p`
+//!   fall in different `H_SP` bins, so the two sides are told apart without splitting histograms by side.
+//! - **Bins.** 8 bins over `[-pi, pi)` in `Sigma_p`. By default each vote is split linearly between the two
+//!   nearest bin centres (circularly): from the bisector of a right-angle corner its walls lie at +-45 degrees
+//!   (`H_SP`) and run at -45 and -135 or +45 and +135 degrees (`H_SD`), all exactly on hard bin edges, where a
+//!   hard vote flips with a millimetre of noise; the soft vote is continuous in the angle. Hard votes (the paper)
+//!   are one switch away ([`CifConfig::soft_binning`]).
+//! - **Scales and normalisation.** Scales `M` and `2M`; the paper halves `h_2M` because it has twice the votes.
+//!   We normalise each of the four 8-bin histograms to sum 1, which is the same for full neighbourhoods and
+//!   also right for truncated ones near polyline ends. Layout: `[H_SP(M), H_SD(M), H_SP(2M), H_SD(2M)]`, 32
+//!   values summing to 4.
+//! - **Similarities.** [`histogram_intersection`] (paper, triangle scoring `S(alpha, beta)`), scaled to `[0, 1]`,
+//!   and [`squared_distance`] `C = sum_k (h_k - h'_k)^2` with the ICP weight [`icp_weight`] `w = 1 / C`
+//!   (paper, Sec. 3.5), guarded against `C = 0`.
+
+use crate::error::ConfigError;
+use crate::geometry::angle_diff;
+use crate::keypoints::Keypoint;
+use crate::resample::Polyline;
+use nalgebra::Point2;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+
+/// Bins of one histogram.
+pub const BINS: usize = 8;
+/// Length of a CIF descriptor: 2 histograms (SP, SD) x 2 scales (M, 2M) x [`BINS`].
+pub const DESCRIPTOR_LEN: usize = 4 * BINS;
+
+/// Settings of the descriptor stage.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CifConfig {
+    /// The small neighbourhood `M` [points each side]; the large one is `2M`. Default 20 (paper).
+    pub neighbourhood_points: usize,
+    /// Split each vote between the two nearest bins (true) or give it to one bin (false, the paper).
+    /// Default true (see the module docs).
+    pub soft_binning: bool,
+}
+
+impl Default for CifConfig {
+    fn default() -> Self {
+        Self {
+            neighbourhood_points: 20,
+            soft_binning: true,
+        }
+    }
+}
+
+impl CifConfig {
+    /// Checks every field; [`CifExtractor::new`] calls this.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=10_000).contains(&self.neighbourhood_points) {
+            return Err(ConfigError {
+                field: "neighbourhood_points",
+                message: "must be in 1..=10000".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The CIF descriptor of one keypoint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Descriptor {
+    /// The keypoint described (copied, so later stages need nothing else).
+    pub keypoint: Keypoint,
+    /// `[H_SP(M), H_SD(M), H_SP(2M), H_SD(2M)]`, each 8-bin histogram summing to 1 (or all 0 when its
+    /// neighbourhood is empty).
+    pub histograms: [f64; DESCRIPTOR_LEN],
+}
+
+impl Descriptor {
+    /// Histogram intersection with `other`, in `[0, 1]` (see [`histogram_intersection`]).
+    pub fn intersection(&self, other: &Descriptor) -> f64 {
+        histogram_intersection(&self.histograms, &other.histograms)
+    }
+
+    /// Squared distance `C` to `other` (see [`squared_distance`]).
+    pub fn squared_distance(&self, other: &Descriptor) -> f64 {
+        squared_distance(&self.histograms, &other.histograms)
+    }
+}
+
+/// Histogram intersection `sum_k min(a_k, b_k) / 4` [-]: 1 for equal descriptors, 0 for disjoint ones (each
+/// descriptor holds four histograms of mass 1). The paper scores triangles with this, Sec. 3.3.
+pub fn histogram_intersection(a: &[f64; DESCRIPTOR_LEN], b: &[f64; DESCRIPTOR_LEN]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x.min(*y)).sum::<f64>() / 4.0
+}
+
+/// Squared Euclidean distance `C = sum_k (a_k - b_k)^2` [-] (paper, Sec. 3.5), in `[0, 8]`.
+pub fn squared_distance(a: &[f64; DESCRIPTOR_LEN], b: &[f64; DESCRIPTOR_LEN]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// The paper's ICP weight of a correspondence, `w = 1 / C` (Sec. 3.5), with `C` floored at
+/// `min_squared_distance` so that identical descriptors give a large finite weight; 0 for a NaN `C`.
+pub fn icp_weight(squared_distance: f64, min_squared_distance: f64) -> f64 {
+    if squared_distance.is_nan() {
+        return 0.0;
+    }
+    let floor = if min_squared_distance > 0.0 {
+        min_squared_distance
+    } else {
+        f64::MIN_POSITIVE
+    };
+    1.0 / squared_distance.max(floor)
+}
+
+/// The descriptor stage: build once from a validated config, run on any scan's polylines and keypoints.
+#[derive(Debug, Clone)]
+pub struct CifExtractor {
+    config: CifConfig,
+}
+
+impl CifExtractor {
+    /// Validates `config` and builds the stage.
+    pub fn new(config: CifConfig) -> Result<Self, ConfigError> {
+        config.validate()?;
+        Ok(Self { config })
+    }
+
+    /// The settings in use.
+    pub fn config(&self) -> &CifConfig {
+        &self.config
+    }
+
+    /// Paper step (2), second half: one descriptor per keypoint, in keypoint order. `polylines` must be the
+    /// slice the keypoints were detected on; a keypoint whose polyline or index is out of range is skipped.
+    pub fn describe(&self, polylines: &[Polyline], keypoints: &[Keypoint]) -> Vec<Descriptor> {
+        keypoints
+            .iter()
+            .filter_map(|kp| {
+                let polyline = polylines.get(kp.polyline)?;
+                (kp.index < polyline.len() && kp.direction_rad.is_finite())
+                    .then(|| self.describe_one(polyline, kp))
+            })
+            .collect()
+    }
+
+    fn describe_one(&self, polyline: &Polyline, kp: &Keypoint) -> Descriptor {
+        let mut histograms = [0.0; DESCRIPTOR_LEN];
+        let m = self.config.neighbourhood_points;
+        for (scale, half_width) in [m, 2 * m].into_iter().enumerate() {
+            let (sp, rest) =
+                histograms[scale * 2 * BINS..(scale + 1) * 2 * BINS].split_at_mut(BINS);
+            self.fill(polyline, kp, half_width, sp, rest);
+        }
+        Descriptor {
+            keypoint: *kp,
+            histograms,
+        }
+    }
+
+    /// Fills `H_SP` and `H_SD` of one scale, then normalises each to sum 1.
+    fn fill(
+        &self,
+        polyline: &Polyline,
+        kp: &Keypoint,
+        half_width: usize,
+        sp: &mut [f64],
+        sd: &mut [f64],
+    ) {
+        let n = polyline.len();
+        let i = kp.index;
+        let p = polyline.points_m[i];
+        // Index range [lo, hi] relative to i; on a closed polyline at most n - 1 distinct neighbours.
+        let (lo, hi) = if polyline.closed {
+            let w = half_width.min((n - 1) / 2) as isize;
+            (-w, w)
+        } else {
+            (
+                -(half_width.min(i) as isize),
+                half_width.min(n - 1 - i) as isize,
+            )
+        };
+        let point = |d: isize| -> Point2<f64> {
+            let j = (i as isize + d).rem_euclid(n as isize) as usize;
+            polyline.points_m[j]
+        };
+        let frame = kp.direction_rad;
+        let mut previous = point(lo);
+        for d in lo..=hi {
+            let q = point(d);
+            // Fig. 4: segment SP_i from p to the neighbour p_i.
+            if d != 0 {
+                let v = q - p;
+                if v.norm_squared() > 0.0 {
+                    self.vote(sp, angle_diff(v.y.atan2(v.x), frame));
+                }
+            }
+            // Fig. 5: segment SD_i between consecutive neighbours p_{i-1} -> p_i.
+            if d != lo {
+                let v = q - previous;
+                if v.norm_squared() > 0.0 {
+                    self.vote(sd, angle_diff(v.y.atan2(v.x), frame));
+                }
+            }
+            previous = q;
+        }
+        for h in [sp, sd] {
+            let total: f64 = h.iter().sum();
+            if total > 0.0 {
+                h.iter_mut().for_each(|x| *x /= total);
+            }
+        }
+    }
+
+    /// Adds one vote for relative angle `theta` [rad] in `[-pi, pi]` (non-finite votes are dropped).
+    fn vote(&self, h: &mut [f64], theta: f64) {
+        if !theta.is_finite() {
+            return;
+        }
+        let width = 2.0 * PI / BINS as f64;
+        let x = (theta + PI) / width;
+        if self.config.soft_binning {
+            // Bin k is centred at -pi + (k + 1/2) width; split linearly between the two nearest centres.
+            let y = x - 0.5;
+            let k0 = y.floor();
+            let frac = y - k0;
+            let k0 = (k0 as i64).rem_euclid(BINS as i64) as usize;
+            h[k0] += 1.0 - frac;
+            h[(k0 + 1) % BINS] += frac;
+        } else {
+            h[(x.floor() as i64).clamp(0, BINS as i64 - 1) as usize] += 1.0;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose2;
+    use crate::keypoints::{KeypointConfig, KeypointDetector};
+    use crate::resample::EndKind;
+
+    fn polyline(points: Vec<Point2<f64>>) -> Polyline {
+        let last = points.len() - 1;
+        Polyline {
+            points_m: points,
+            closed: false,
+            start: EndKind::ScanEdge,
+            end: EndKind::ScanEdge,
+            first_beam: 0,
+            last_beam: last,
+        }
+    }
+
+    fn ell() -> Vec<Point2<f64>> {
+        let mut pts: Vec<Point2<f64>> =
+            (0..=50).map(|i| Point2::new(i as f64 * 0.1, 0.0)).collect();
+        pts.extend((1..=50).map(|i| Point2::new(5.0, i as f64 * 0.1)));
+        pts
+    }
+
+    fn describe(points: Vec<Point2<f64>>, soft: bool) -> Vec<Descriptor> {
+        let polylines = [polyline(points)];
+        let kps = KeypointDetector::new(KeypointConfig::default())
+            .unwrap()
+            .detect(&polylines);
+        CifExtractor::new(CifConfig {
+            soft_binning: soft,
+            ..Default::default()
+        })
+        .unwrap()
+        .describe(&polylines, &kps)
+    }
+
+    #[test]
+    fn histograms_sum_to_one_and_corner_votes_land_where_expected() {
+        for soft in [true, false] {
+            let d = describe(ell(), soft);
+            assert_eq!(d.len(), 1);
+            for h in d[0].histograms.chunks(BINS) {
+                assert!((h.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+            }
+            // The bisector points at 135 deg; the arms (-x, +y) are at +-45 deg from it: between bin centres
+            // 2 (-67.5) and 3 (-22.5), and 4 (22.5) and 5 (67.5). Each arm holds half of H_SP.
+            let sp = &d[0].histograms[..BINS];
+            assert!(
+                (sp[2] + sp[3] - 0.5).abs() < 1e-9 && (sp[4] + sp[5] - 0.5).abs() < 1e-9,
+                "{sp:?}"
+            );
+            // The segments run along +x (-135 deg) and then +y (-45 deg): bins 0/1 and 2/3.
+            let sd = &d[0].histograms[BINS..2 * BINS];
+            assert!(
+                (sd[0] + sd[1] - 0.5).abs() < 1e-9 && (sd[2] + sd[3] - 0.5).abs() < 1e-9,
+                "{sd:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn rigid_motion_leaves_descriptor_unchanged() {
+        let a = describe(ell(), true);
+        let moved = pose2(-3.0, 7.5, 2.2);
+        let b = describe(ell().iter().map(|p| moved * p).collect(), true);
+        assert_eq!(a.len(), b.len());
+        let diff = squared_distance(&a[0].histograms, &b[0].histograms);
+        assert!(diff < 1e-20, "{diff}");
+        assert!((a[0].intersection(&b[0]) - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn similarity_measures_and_weight_guard() {
+        let mut a = [0.0; DESCRIPTOR_LEN];
+        let mut b = [0.0; DESCRIPTOR_LEN];
+        for h in 0..4 {
+            a[h * BINS] = 1.0;
+            b[h * BINS + 1] = 1.0;
+        }
+        assert_eq!(histogram_intersection(&a, &a), 1.0);
+        assert_eq!(histogram_intersection(&a, &b), 0.0);
+        assert_eq!(squared_distance(&a, &b), 8.0);
+        assert_eq!(icp_weight(0.0, 1e-6), 1e6);
+        assert_eq!(icp_weight(0.5, 1e-6), 2.0);
+        assert!(icp_weight(0.0, 0.0).is_finite());
+        assert_eq!(icp_weight(f64::NAN, 1e-6), 0.0);
+    }
+
+    #[test]
+    fn out_of_range_keypoints_are_skipped() {
+        let polylines = [polyline(ell())];
+        let mut kps = KeypointDetector::new(KeypointConfig::default())
+            .unwrap()
+            .detect(&polylines);
+        let mut bad = kps[0];
+        bad.polyline = 5;
+        kps.push(bad);
+        bad.polyline = 0;
+        bad.index = 1000;
+        kps.push(bad);
+        let e = CifExtractor::new(CifConfig::default()).unwrap();
+        assert_eq!(e.describe(&polylines, &kps).len(), 1);
+        assert!(CifExtractor::new(CifConfig {
+            neighbourhood_points: 0,
+            ..Default::default()
+        })
+        .is_err());
+    }
+}
