@@ -19,11 +19,14 @@
 #![warn(missing_docs)]
 
 pub mod build_map;
+pub mod cif;
 pub mod error;
 pub mod geometry;
 pub mod icp;
 pub mod io;
+pub mod keypoints;
 pub mod map;
+pub mod resample;
 pub mod scan;
 pub mod verify;
 
