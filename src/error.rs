@@ -122,8 +122,7 @@ pub struct ReadError {
     pub path: PathBuf,
     /// Where in the file, when known.
     pub location: Option<Location>,
-    /// What is wrong.
-    #[source]
+    /// What is wrong (shown in the message, so not also reported as the error's source).
     pub kind: ReadErrorKind,
 }
 
@@ -176,7 +175,7 @@ impl ReadError {
 
 /// An error writing a file.
 #[derive(Debug, thiserror::Error)]
-#[error("cannot write {}: {source}", path.display())]
+#[error("cannot write {}", path.display())]
 pub struct WriteError {
     /// The file that could not be written.
     pub path: PathBuf,

@@ -1,1 +1,443 @@
-fn main() {}
+//! `localize-scan`: where is this laser scan in this map?
+//!
+//! The main job localizes every scan of a ROS 2 bag or CARMEN log in a map_server map; `build-map`
+//! makes such a map from a log with corrected poses; `info` shows what a map, bag or log holds.
+
+use anyhow::{bail, Context, Result};
+use cifloc::build_map::{build_map, BuildMapConfig};
+use cifloc::geometry::heading;
+use cifloc::io::{self, map_server, ScanRecord, ScanSourceKind};
+use cifloc::map::OccupancyGrid;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "localize-scan",
+    version,
+    about = "Global localization of one 2D laser scan in an occupancy-grid map, no initial guess",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    localize: LocalizeArgs,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Build a map_server map from a CARMEN log whose FLASER poses are corrected (map-frame) poses.
+    BuildMap(BuildMapArgs),
+    /// Show what a map (YAML), ROS 2 bag or CARMEN log holds, as this tool reads it.
+    Info(InfoArgs),
+}
+
+#[derive(Args, Debug)]
+struct LocalizeArgs {
+    /// The map: a map_server YAML (image + resolution + origin).
+    #[arg(long, value_name = "MAP.yaml")]
+    map: Option<PathBuf>,
+    /// The query scans: a ROS 2 bag directory, an .mcap file, or a CARMEN log (.clf, .log, .gz).
+    #[arg(long, value_name = "QUERIES")]
+    scans: Option<PathBuf>,
+    /// LaserScan topic of a bag (default: the only one).
+    #[arg(long)]
+    topic: Option<String>,
+    /// Localize every N-th scan only.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    every: u64,
+    /// Stop after this many localized scans.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Output: a readable table, or one JSON object per scan (the EVAL.md contract).
+    #[arg(long, value_enum, default_value_t = Format::Text)]
+    format: Format,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Which localizer: the layered default, the CIF fast path alone, or branch and bound alone.
+    #[arg(long, value_enum, default_value_t = Method::Auto)]
+    method: Method,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum Format {
+    Text,
+    Jsonl,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum Method {
+    Auto,
+    Cif,
+    Bnb,
+}
+
+#[derive(Args, Debug)]
+struct BuildMapArgs {
+    /// A CARMEN log with corrected poses (e.g. ../shared/data/radish-corrected/intel-corrected.log.gz).
+    #[arg(long, value_name = "CORRECTED_LOG")]
+    log: PathBuf,
+    /// Which laser scans to use: `A..B` (0-based, B excluded), `A..`, `..B`, `first-half` or
+    /// `second-half` (N/2 by integer division, as EVAL.md splits a log). Default: all.
+    #[arg(long, value_name = "RANGE")]
+    scans: Option<String>,
+    /// Cell side [m].
+    #[arg(long, default_value_t = 0.05)]
+    resolution: f64,
+    /// Output YAML; the PGM is written beside it with the same name.
+    #[arg(long, value_name = "maps/NAME.yaml")]
+    out: PathBuf,
+    /// Also render the map as a PNG here, to look at.
+    #[arg(long, value_name = "PATH.png")]
+    png: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+struct InfoArgs {
+    /// A map_server YAML, a ROS 2 bag (directory or .mcap) or a CARMEN log.
+    path: PathBuf,
+    /// For a bag: the LaserScan topic whose scans are summarised (default: the only one).
+    #[arg(long)]
+    topic: Option<String>,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let outcome = match cli.command {
+        Some(Command::BuildMap(args)) => run_build_map(&args),
+        Some(Command::Info(args)) => run_info(&args),
+        None => run_localize(&cli.localize),
+    };
+    match outcome {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("localize-scan: error: {error:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+/// A half-open range of scan indices chosen on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ScanRange {
+    Indices(Option<usize>, Option<usize>),
+    FirstHalf,
+    SecondHalf,
+}
+
+impl ScanRange {
+    fn parse(text: &str) -> Result<Self> {
+        match text {
+            "first-half" => return Ok(Self::FirstHalf),
+            "second-half" => return Ok(Self::SecondHalf),
+            _ => {}
+        }
+        let Some((a, b)) = text.split_once("..") else {
+            bail!("--scans `{text}`: expected A..B, A.., ..B, first-half or second-half");
+        };
+        let bound = |s: &str| -> Result<Option<usize>> {
+            if s.is_empty() {
+                Ok(None)
+            } else {
+                s.parse()
+                    .map(Some)
+                    .with_context(|| format!("--scans `{text}`: `{s}` is not a scan index"))
+            }
+        };
+        let (a, b) = (bound(a)?, bound(b)?);
+        if let (Some(a), Some(b)) = (a, b) {
+            if a >= b {
+                bail!("--scans `{text}` selects no scan");
+            }
+        }
+        Ok(Self::Indices(a, b))
+    }
+
+    /// The concrete bounds for a log of `total` scans.
+    fn bounds(self, total: usize) -> (usize, usize) {
+        match self {
+            Self::FirstHalf => (0, total / 2),
+            Self::SecondHalf => (total / 2, total),
+            Self::Indices(a, b) => (a.unwrap_or(0), b.unwrap_or(total).min(total)),
+        }
+    }
+}
+
+fn run_build_map(args: &BuildMapArgs) -> Result<()> {
+    let started = Instant::now();
+    let range = args.scans.as_deref().map(ScanRange::parse).transpose()?;
+    let records: Vec<ScanRecord> =
+        io::carmen::open_laser_scans(&args.log)?.collect::<Result<_, _>>()?;
+    let (start, end) = range.map_or((0, records.len()), |r| r.bounds(records.len()));
+    let chosen = records.get(start..end).unwrap_or(&[]);
+    if chosen.is_empty() {
+        bail!(
+            "{}: no laser scans in {start}..{end} (the log has {})",
+            args.log.display(),
+            records.len()
+        );
+    }
+    let posed: Vec<_> = chosen
+        .iter()
+        .filter_map(|r| r.logged_pose.as_ref().map(|p| (p, &r.scan)))
+        .collect();
+    if posed.len() < chosen.len() {
+        bail!("{}: some scans carry no pose", args.log.display());
+    }
+    let config = BuildMapConfig {
+        resolution_m: args.resolution,
+        ..BuildMapConfig::default()
+    };
+    let grid = build_map(posed.iter().copied(), &config)
+        .with_context(|| format!("building a map from {}", args.log.display()))?;
+    let pgm = map_server::write_map(&grid, &args.out)?;
+    if let Some(png) = &args.png {
+        io::png::write_grid_png(&grid, png)?;
+    }
+    let (free, occupied, unknown) = grid.state_counts();
+    eprintln!(
+        "built {} x {} cells at {} m from scans {start}..{end} of {} ({} scans) in {:.1} s: {free} free, {occupied} occupied, {unknown} unknown",
+        grid.width(),
+        grid.height(),
+        grid.resolution_m(),
+        args.log.display(),
+        chosen.len(),
+        started.elapsed().as_secs_f64()
+    );
+    println!("{}", args.out.display());
+    println!("{}", pgm.display());
+    Ok(())
+}
+
+fn run_info(args: &InfoArgs) -> Result<()> {
+    let path = &args.path;
+    if map_server::is_map_yaml(path) {
+        let map = map_server::read_map(path)?;
+        print_map_info(path, &map);
+        return Ok(());
+    }
+    match io::scan_source_kind(path) {
+        ScanSourceKind::RosBag => {
+            let info = io::rosbag::bag_info(path)?;
+            print_bag_info(&info);
+        }
+        ScanSourceKind::Carmen => {
+            if args.topic.is_some() {
+                bail!("{}: --topic applies to ROS 2 bags only", path.display());
+            }
+            let info = io::carmen::log_info(path)?;
+            print_log_info(path, &info);
+        }
+    }
+    print_scan_summary(path, args.topic.as_deref())
+}
+
+fn print_bag_info(info: &io::rosbag::BagInfo) {
+    println!("ROS 2 bag {}", info.path.display());
+    for file in &info.files {
+        println!("  file         {}", file.display());
+    }
+    let compression = if info.compression.is_empty() {
+        "no chunks".to_string()
+    } else {
+        info.compression.join(", ")
+    };
+    println!("  chunks       {compression}");
+    println!("  messages     {}", info.message_count);
+    if let (Some(start), Some(_)) = (info.start_ns, info.end_ns) {
+        println!(
+            "  time span    {:.3} s from {:.3} s (log time since the epoch)",
+            info.duration_s(),
+            start as f64 * 1e-9
+        );
+    }
+    println!("  topics");
+    for topic in &info.topics {
+        let span = match (topic.first_log_time_ns, topic.last_log_time_ns) {
+            (Some(a), Some(b)) => format!("{:.3} .. {:.3} s", a as f64 * 1e-9, b as f64 * 1e-9),
+            _ => "no messages".into(),
+        };
+        println!(
+            "    {:<20} {:<28} {:>8} msgs  {}  {span}",
+            topic.name, topic.message_type, topic.message_count, topic.message_encoding
+        );
+    }
+}
+
+fn print_log_info(path: &Path, info: &io::carmen::LogInfo) {
+    println!("CARMEN log {}", path.display());
+    println!(
+        "  records      {} FLASER, {} ROBOTLASER1, {} ODOM, {} other lines skipped",
+        info.flaser_count, info.robotlaser1_count, info.odom_count, info.skipped_lines
+    );
+    if let Some(max) = info.max_range_m {
+        println!("  max value    {max} m (no-return codes included)");
+    }
+    if let Some(offset) = info.frontlaser_offset_m {
+        println!("  laser offset {offset} m (PARAM robot_frontlaser_offset, not applied)");
+    }
+}
+
+fn print_map_info(path: &Path, map: &map_server::MapServerMap) {
+    let grid: &OccupancyGrid = &map.grid;
+    let (free, occupied, unknown) = grid.state_counts();
+    let n = (grid.width() * grid.height()) as f64;
+    let origin = grid.map_from_grid();
+    println!("map {}", path.display());
+    println!("  image        {}", map.metadata.image.display());
+    println!(
+        "  size         {} x {} cells at {} m = {:.2} x {:.2} m",
+        grid.width(),
+        grid.height(),
+        grid.resolution_m(),
+        grid.width() as f64 * grid.resolution_m(),
+        grid.height() as f64 * grid.resolution_m()
+    );
+    println!(
+        "  origin       [{}, {}, {}] (x m, y m, yaw rad)",
+        origin.translation.x,
+        origin.translation.y,
+        heading(origin)
+    );
+    println!(
+        "  mode         {}, negate {}, occupied_thresh {}, free_thresh {}",
+        map.metadata.mode.as_str(),
+        map.metadata.negate as u8,
+        map.metadata.occupied_thresh,
+        map.metadata.free_thresh
+    );
+    println!(
+        "  cells        {free} free ({:.1} %), {occupied} occupied ({:.1} %), {unknown} unknown ({:.1} %)",
+        100.0 * free as f64 / n,
+        100.0 * occupied as f64 / n,
+        100.0 * unknown as f64 / n
+    );
+    let corners = grid.corners();
+    let (min_x, max_x) = corners
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, c| {
+            (a.0.min(c.x), a.1.max(c.x))
+        });
+    let (min_y, max_y) = corners
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, c| {
+            (a.0.min(c.y), a.1.max(c.y))
+        });
+    println!("  map extent   x [{min_x:.2}, {max_x:.2}] m, y [{min_y:.2}, {max_y:.2}] m");
+}
+
+/// Beams, angles, range limits and invalid beams of every scan, as the localizer will see them.
+fn print_scan_summary(path: &Path, topic: Option<&str>) -> Result<()> {
+    let stream = io::open_scans(path, topic)?;
+    let mut count = 0usize;
+    let mut beams = std::collections::BTreeMap::<usize, usize>::new();
+    let mut angles = std::collections::BTreeSet::<(i64, i64)>::new();
+    let mut limits = std::collections::BTreeSet::<(i64, i64)>::new();
+    let (mut total_beams, mut invalid_beams, mut too_few) = (0usize, 0usize, 0usize);
+    let (mut first_stamp, mut last_stamp) = (f64::INFINITY, f64::NEG_INFINITY);
+    for record in stream {
+        let scan = record?.scan;
+        count += 1;
+        *beams.entry(scan.len()).or_default() += 1;
+        angles.insert((
+            (scan.angle_min_rad * 1e6).round() as i64,
+            (scan.angle_increment_rad * 1e7).round() as i64,
+        ));
+        limits.insert((
+            (scan.range_min_m * 1e3).round() as i64,
+            (scan.range_max_m * 1e3).round() as i64,
+        ));
+        let valid = scan.valid_count();
+        total_beams += scan.len();
+        invalid_beams += scan.len() - valid;
+        if valid < 60 {
+            too_few += 1;
+        }
+        first_stamp = first_stamp.min(scan.stamp_s);
+        last_stamp = last_stamp.max(scan.stamp_s);
+    }
+    println!("laser scans    {count}");
+    if count == 0 {
+        return Ok(());
+    }
+    let beams: Vec<String> = beams
+        .iter()
+        .map(|(b, n)| format!("{b} beams x {n}"))
+        .collect();
+    println!("  beams        {}", beams.join(", "));
+    for (min, inc) in &angles {
+        let (min, inc) = (*min as f64 * 1e-6, *inc as f64 * 1e-7);
+        println!(
+            "  angles       angle_min {min:.6} rad ({:.2} deg), angle_increment {inc:.7} rad ({:.4} deg)",
+            min.to_degrees(),
+            inc.to_degrees()
+        );
+    }
+    for (lo, hi) in &limits {
+        println!(
+            "  range limits [{:.3}, {:.3}] m",
+            *lo as f64 * 1e-3,
+            *hi as f64 * 1e-3
+        );
+    }
+    println!(
+        "  invalid      {invalid_beams} of {total_beams} beams ({:.1} %): NaN, inf or outside the range limits",
+        100.0 * invalid_beams as f64 / total_beams.max(1) as f64
+    );
+    println!("  few beams    {too_few} scans have fewer than 60 valid beams");
+    println!(
+        "  stamps       {first_stamp:.3} .. {last_stamp:.3} s ({:.1} s)",
+        last_stamp - first_stamp
+    );
+    Ok(())
+}
+
+fn run_localize(args: &LocalizeArgs) -> Result<()> {
+    let (Some(map_path), Some(scans_path)) = (&args.map, &args.scans) else {
+        bail!("give --map MAP.yaml and --scans QUERIES, or a subcommand (build-map, info); see --help");
+    };
+    if let Some(threads) = args.threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.max(1))
+            .build_global()
+            .context("setting up the worker threads")?;
+    }
+    let started = Instant::now();
+    let map = map_server::read_map(map_path)?;
+    eprintln!(
+        "map {}: {} x {} cells at {} m, loaded in {:.0} ms",
+        map_path.display(),
+        map.grid.width(),
+        map.grid.height(),
+        map.grid.resolution_m(),
+        started.elapsed().as_secs_f64() * 1e3
+    );
+    // Read and check every query before any work: a broken file fails fast with its name.
+    let stream = io::open_scans(scans_path, args.topic.as_deref())?;
+    let mut queries = Vec::new();
+    for record in stream {
+        let record = record?;
+        if !(record.index as u64).is_multiple_of(args.every) {
+            continue;
+        }
+        queries.push(record);
+        if args.limit.is_some_and(|limit| queries.len() >= limit) {
+            break;
+        }
+    }
+    let usable = queries.iter().filter(|q| q.scan.valid_count() >= 2).count();
+    eprintln!(
+        "queries {}: {} scans selected, {usable} with valid beams",
+        scans_path.display(),
+        queries.len()
+    );
+    bail!(
+        "method `{:?}` is not available yet: the localizer arrives with the one-scan localization issue; \
+         the inputs above were read and checked",
+        args.method
+    )
+}

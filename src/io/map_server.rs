@@ -456,13 +456,23 @@ pub fn write_map(grid: &OccupancyGrid, yaml_path: &Path) -> Result<PathBuf, Writ
     Ok(pgm_path)
 }
 
-/// Shortest text that reads back to the same f64, always with a decimal point (so YAML reads a real).
+/// A float with at most 9 decimals (a nanometre), trailing zeros trimmed but always with a decimal
+/// point, so YAML reads a real and the grid arithmetic's rounding noise does not show.
 fn fmt_float(value: f64) -> String {
-    let text = format!("{value:?}");
-    if text.contains(['.', 'e', 'E']) || !value.is_finite() {
-        text
+    if !value.is_finite() {
+        return format!("{value}");
+    }
+    let text = format!("{value:.9}");
+    let text = text.trim_end_matches('0');
+    let text = if text.ends_with('.') {
+        format!("{text}0")
     } else {
-        format!("{text}.0")
+        text.to_string()
+    };
+    if text == "-0.0" {
+        "0.0".into()
+    } else {
+        text
     }
 }
 
@@ -482,7 +492,9 @@ mod tests {
     fn fmt_float_round_trips() {
         for v in [0.05, -17.805808, 0.0, 1e-7, 3.0, -2.93826] {
             assert_eq!(fmt_float(v).parse::<f64>().unwrap(), v);
-            assert!(fmt_float(v).contains(['.', 'e']));
+            assert!(fmt_float(v).contains('.'));
         }
+        assert_eq!(fmt_float(-11.700000000000001), "-11.7");
+        assert_eq!(fmt_float(-1e-12), "0.0");
     }
 }

@@ -1,5 +1,8 @@
-//! Integration tests, one binary: the readers on the real data of ../shared/data, map building, and
-//! the command line.
+//! Integration tests, one binary: the readers on the real data of ../shared/data, map building, the
+//! pipeline stages on real scans, and the command line.
 
+mod carmen;
+mod cif;
 mod common;
 mod map_server;
+mod rosbag;
