@@ -33,6 +33,24 @@ enum Command {
     BuildMap(BuildMapArgs),
     /// Show what a map (YAML), ROS 2 bag or CARMEN log holds, as this tool reads it.
     Info(InfoArgs),
+    /// Convert the laser scans (and raw odometry) of a CARMEN log into a ROS 2 bag (MCAP, CDR).
+    Convert(ConvertArgs),
+}
+
+#[derive(Args, Debug)]
+struct ConvertArgs {
+    /// The CARMEN log (.clf, .log, .gz).
+    #[arg(long)]
+    log: PathBuf,
+    /// Which laser scans: `A..B`, `A..`, `..B`, `first-half`, `second-half` (default: all).
+    #[arg(long, value_name = "RANGE")]
+    scans: Option<String>,
+    /// Keep every N-th scan of the range.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    every: u64,
+    /// The bag directory to create (metadata.yaml + NAME_0.mcap).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -110,6 +128,7 @@ fn main() -> ExitCode {
     let outcome = match cli.command {
         Some(Command::BuildMap(args)) => run_build_map(&args),
         Some(Command::Info(args)) => run_info(&args),
+        Some(Command::Convert(args)) => run_convert(&args),
         None => run_localize(&cli.localize),
     };
     match outcome {
@@ -210,6 +229,45 @@ fn run_build_map(args: &BuildMapArgs) -> Result<()> {
     );
     println!("{}", args.out.display());
     println!("{}", pgm.display());
+    Ok(())
+}
+
+fn run_convert(args: &ConvertArgs) -> Result<()> {
+    let range = args.scans.as_deref().map(ScanRange::parse).transpose()?;
+    let records: Vec<ScanRecord> =
+        io::carmen::open_laser_scans(&args.log)?.collect::<Result<_, _>>()?;
+    let (start, end) = range.map_or((0, records.len()), |r| r.bounds(records.len()));
+    let scans: Vec<_> = records
+        .get(start..end)
+        .unwrap_or(&[])
+        .iter()
+        .step_by(args.every as usize)
+        .map(|r| r.scan.clone())
+        .collect();
+    if scans.is_empty() {
+        bail!("{}: no laser scans in {start}..{end}", args.log.display());
+    }
+    if args.out.join("metadata.yaml").exists() {
+        bail!(
+            "{}: a bag is already there; not overwriting it",
+            args.out.display()
+        );
+    }
+    // Odometry within the scans' time span; ODOM lines stamped 0 (the corrected poses that corrected
+    // logs repeat after each scan) are not odometry and are left out.
+    let (first, last) = (scans[0].stamp_s, scans[scans.len() - 1].stamp_s);
+    let odometry: Vec<_> = io::carmen::read_odometry(&args.log)?
+        .into_iter()
+        .filter(|o| o.stamp_s > 0.0 && o.stamp_s >= first && o.stamp_s <= last)
+        .collect();
+    let mcap = io::rosbag_writer::write_bag(&args.out, &scans, &odometry)?;
+    eprintln!(
+        "wrote {} scans (scans {start}..{end} every {}) and {} odometry messages",
+        scans.len(),
+        args.every,
+        odometry.len()
+    );
+    println!("{}", mcap.display());
     Ok(())
 }
 

@@ -1,8 +1,10 @@
 //! Integration tests, one binary: the readers on the real data of ../shared/data, map building, the
 //! pipeline stages on real scans, and the command line.
 
+mod build_map;
 mod carmen;
 mod cif;
+mod cli;
 mod common;
 mod map_server;
 mod rosbag;

@@ -1,0 +1,233 @@
+//! The command line: `info`, `build-map`, `convert` and the main command's input checks, run as a user
+//! runs them.
+
+use crate::common::shared_data;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_localize-scan"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("the binary runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// The `message_count` of each topic in a bag's metadata.yaml, read independently of the library.
+fn metadata_counts(bag: &Path) -> Vec<(String, u64)> {
+    let text = std::fs::read_to_string(bag.join("metadata.yaml")).unwrap();
+    let docs = yaml_rust2::YamlLoader::load_from_str(&text).unwrap();
+    let topics = docs[0]["rosbag2_bagfile_information"]["topics_with_message_count"]
+        .as_vec()
+        .unwrap();
+    topics
+        .iter()
+        .map(|t| {
+            (
+                t["topic_metadata"]["name"].as_str().unwrap().to_string(),
+                t["message_count"].as_i64().unwrap() as u64,
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn info_on_both_real_bags_prints_the_counts_of_their_metadata() {
+    for bag in ["rosbag2/intel_ros2", "rosbag2/csail_ros2"] {
+        let path = shared_data().join(bag);
+        let out = run(&["info", path.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        let text = stdout(&out);
+        for (topic, count) in metadata_counts(&path) {
+            let line = text
+                .lines()
+                .find(|l| l.trim_start().starts_with(&format!("{topic} ")))
+                .unwrap_or_else(|| panic!("{bag}: no line for {topic} in\n{text}"));
+            assert!(
+                line.contains(&format!(" {count} msgs")),
+                "{bag} {topic}: {line}"
+            );
+        }
+        let scans = metadata_counts(&path)
+            .into_iter()
+            .find(|(t, _)| t == "/scan")
+            .unwrap()
+            .1;
+        assert!(text.contains(&format!("laser scans    {scans}")), "{text}");
+    }
+}
+
+#[test]
+fn info_on_a_map_and_a_log() {
+    let out = run(&[
+        "info",
+        shared_data().join("cases/intel/map.yaml").to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        stdout(&out).contains("763 x 785 cells at 0.05 m"),
+        "{}",
+        stdout(&out)
+    );
+    let out = run(&["info", "scans/intel-queries.clf"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(
+        text.contains("46 FLASER") && text.contains("laser scans    46"),
+        "{text}"
+    );
+    assert!(text.contains("180 beams x 46"), "{text}");
+}
+
+#[test]
+fn build_map_writes_a_map_that_reads_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let yaml = dir.path().join("maps/intel-slice.yaml");
+    let png = dir.path().join("intel-slice.png");
+    let log = shared_data().join("radish-corrected/intel-corrected.log.gz");
+    let out = run(&[
+        "build-map",
+        "--log",
+        log.to_str().unwrap(),
+        "--scans",
+        "0..100",
+        "--out",
+        yaml.to_str().unwrap(),
+        "--png",
+        png.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let map = cifloc::io::map_server::read_map(&yaml).unwrap();
+    let (free, occupied, _) = map.grid.state_counts();
+    assert!(free > 10_000 && occupied > 1_000, "{free} {occupied}");
+    assert!(png.exists());
+    let out = run(&[
+        "build-map",
+        "--log",
+        log.to_str().unwrap(),
+        "--scans",
+        "5000..",
+        "--out",
+        yaml.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("no laser scans in 5000..910"),
+        "{}",
+        stderr(&out)
+    );
+}
+
+#[test]
+fn the_shipped_bag_and_log_hold_the_same_scans() {
+    use cifloc::io::open_scans;
+    let from_bag: Vec<_> = open_scans(
+        Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scans/intel-queries")),
+        None,
+    )
+    .unwrap()
+    .map(|r| r.unwrap().scan)
+    .collect();
+    let from_log: Vec<_> = open_scans(
+        Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/scans/intel-queries.clf"
+        )),
+        None,
+    )
+    .unwrap()
+    .map(|r| r.unwrap().scan)
+    .collect();
+    assert_eq!(from_bag.len(), 46);
+    assert_eq!(from_bag.len(), from_log.len());
+    for (b, l) in from_bag.iter().zip(&from_log) {
+        assert_eq!(b.ranges_m, l.ranges_m);
+        assert!((b.stamp_s - l.stamp_s).abs() < 1e-6);
+        assert!((b.angle_increment_rad - l.angle_increment_rad).abs() < 1e-7);
+        // The same beams are valid in both, whatever each format calls its range limits.
+        let valid = |s: &cifloc::Scan| {
+            s.ranges_m
+                .iter()
+                .map(|&r| s.is_valid_range(r))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(valid(b), valid(l));
+    }
+}
+
+#[test]
+fn bad_inputs_name_the_file_and_exit_nonzero() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad_yaml = dir.path().join("bad.yaml");
+    std::fs::write(&bad_yaml, "image: [unclosed\n").unwrap();
+    let short_log = dir.path().join("short.clf");
+    std::fs::write(&short_log, "FLASER 180 1.0 2.0\n").unwrap();
+    let bag = shared_data().join("rosbag2/intel_ros2");
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (
+            vec![
+                "--map".into(),
+                "/no/such/map.yaml".into(),
+                "--scans".into(),
+                "scans/intel-queries.clf".into(),
+            ],
+            "/no/such/map.yaml: no such file or directory",
+        ),
+        (
+            vec![
+                "--map".into(),
+                bad_yaml.display().to_string(),
+                "--scans".into(),
+                "scans/intel-queries.clf".into(),
+            ],
+            "bad.yaml, line",
+        ),
+        (
+            vec![
+                "--map".into(),
+                "maps/intel.yaml".into(),
+                "--scans".into(),
+                short_log.display().to_string(),
+            ],
+            "short.clf, line 1: FLASER record has 3 fields",
+        ),
+        (
+            vec![
+                "--map".into(),
+                "maps/intel.yaml".into(),
+                "--scans".into(),
+                bag.display().to_string(),
+                "--topic".into(),
+                "/odom".into(),
+            ],
+            "has schema `nav_msgs/msg/Odometry`, expected `sensor_msgs/msg/LaserScan`",
+        ),
+        (
+            vec!["info".into(), "/no/such/log.clf".into()],
+            "/no/such/log.clf: no such file or directory",
+        ),
+        (
+            vec!["--map".into(), "maps/intel.yaml".into()],
+            "give --map MAP.yaml and --scans QUERIES",
+        ),
+    ];
+    for (args, expected) in cases {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = run(&args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        assert!(
+            stderr(&out).contains(expected),
+            "{args:?}: {}",
+            stderr(&out)
+        );
+        assert!(!stderr(&out).contains("panicked"), "{}", stderr(&out));
+    }
+}
