@@ -17,6 +17,8 @@
 //! [`io`] is the only module that touches files; [`geometry`], [`scan`] and [`map`] hold the types the
 //! stages pass; [`build_map`] ray-casts a corrected log into a grid.
 #![warn(missing_docs)]
+// Units are written in brackets, `[m]`, `[rad]`, which rustdoc would otherwise read as links.
+#![allow(rustdoc::broken_intra_doc_links)]
 
 pub mod build_map;
 pub mod cif;

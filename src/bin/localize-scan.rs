@@ -103,7 +103,7 @@ struct BuildMapArgs {
     /// `second-half` (N/2 by integer division, as EVAL.md splits a log). Default: all.
     #[arg(long, value_name = "RANGE")]
     scans: Option<String>,
-    /// Cell side [m].
+    /// Cell side, in metres.
     #[arg(long, default_value_t = 0.05)]
     resolution: f64,
     /// Output YAML; the PGM is written beside it with the same name.
