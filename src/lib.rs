@@ -23,6 +23,7 @@
 pub mod build_map;
 pub mod cif;
 pub mod error;
+pub mod eval;
 pub mod geometry;
 pub mod icp;
 pub mod io;

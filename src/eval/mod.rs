@@ -1,0 +1,297 @@
+//! The protocol of `../shared/EVAL.md`: ground truth, outcomes and the summary figures.
+//!
+//! A localizable query is **correct** when the status is `localized` and the pose is within 0.30 m and
+//! 3.0 degrees of the reference, **wrong** when `localized` but farther, **abstained** otherwise.
+
+use crate::error::{ReadError, ReadErrorKind};
+use crate::geometry::{pose2, pose_error, Pose2};
+use serde::Serialize;
+use std::path::Path;
+
+/// Translation tolerance of a correct answer [m].
+pub const CORRECT_TRANSLATION_M: f64 = 0.30;
+/// Rotation tolerance of a correct answer [rad] (3 degrees).
+pub const CORRECT_ROTATION_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
+
+/// One reference pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reference {
+    /// The query's index (0-based among the laser scans of the query file).
+    pub index: usize,
+    /// The reference `map_from_laser`.
+    pub map_from_laser: Pose2,
+    /// Whether the query counts (EVAL.md's localizable rule); `true` when the file does not say.
+    pub localizable: bool,
+}
+
+/// Reads a CSV with a header naming at least `index,x,y,theta` (optionally `localizable`), like
+/// `../shared/data/cases/*/gt.csv`.
+pub fn read_reference_csv(path: &Path) -> Result<Vec<Reference>, ReadError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ReadError::io(path, e))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let Some((_, header)) = lines.next() else {
+        return Err(ReadError::new(path, ReadErrorKind::Empty));
+    };
+    let columns: Vec<&str> = header.split(',').map(str::trim).collect();
+    let column = |name: &'static str| {
+        columns
+            .iter()
+            .position(|c| *c == name)
+            .ok_or_else(|| ReadError::at_line(path, 1, ReadErrorKind::MissingKey(name)))
+    };
+    let (ci, cx, cy, ct) = (
+        column("index")?,
+        column("x")?,
+        column("y")?,
+        column("theta")?,
+    );
+    let cl = columns.iter().position(|c| *c == "localizable");
+    let mut out = Vec::new();
+    for (n, line) in lines {
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        let get = |i: usize| -> Result<&str, ReadError> {
+            fields.get(i).copied().ok_or_else(|| {
+                ReadError::at_line(
+                    path,
+                    n + 1,
+                    ReadErrorKind::TooFewFields {
+                        record: "CSV row".into(),
+                        expected: columns.len(),
+                        found: fields.len(),
+                    },
+                )
+            })
+        };
+        let number = |i: usize| -> Result<f64, ReadError> {
+            let text = get(i)?;
+            text.parse::<f64>().map_err(|_| {
+                ReadError::at_line(
+                    path,
+                    n + 1,
+                    ReadErrorKind::NotANumber {
+                        record: "CSV row".into(),
+                        index: i,
+                        text: text.into(),
+                    },
+                )
+            })
+        };
+        let index = number(ci)?;
+        if !(index >= 0.0 && index.fract() == 0.0) {
+            return Err(ReadError::at_line(
+                path,
+                n + 1,
+                ReadErrorKind::InvalidValue {
+                    key: "index".into(),
+                    message: format!("{index} is not a scan index"),
+                },
+            ));
+        }
+        let localizable = match cl {
+            Some(c) => number(c)? != 0.0,
+            None => true,
+        };
+        out.push(Reference {
+            index: index as usize,
+            map_from_laser: pose2(number(cx)?, number(cy)?, number(ct)?),
+            localizable,
+        });
+    }
+    Ok(out)
+}
+
+/// The outcome of one scored query.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// Localized within tolerance.
+    Correct,
+    /// Localized, but outside tolerance.
+    Wrong,
+    /// Any other status, or no answer.
+    Abstained,
+}
+
+/// Scores one answer against its reference; returns the outcome and, for a localized answer, the
+/// translation [m] and rotation [rad] errors.
+pub fn classify(
+    localized_pose: Option<&Pose2>,
+    reference: &Pose2,
+) -> (Outcome, Option<(f64, f64)>) {
+    match localized_pose {
+        None => (Outcome::Abstained, None),
+        Some(pose) => {
+            let (dt, dr) = pose_error(pose, reference);
+            let outcome = if dt <= CORRECT_TRANSLATION_M && dr <= CORRECT_ROTATION_RAD {
+                Outcome::Correct
+            } else {
+                Outcome::Wrong
+            };
+            (outcome, Some((dt, dr)))
+        }
+    }
+}
+
+/// One scored query: what the summary needs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scored {
+    /// The outcome.
+    pub outcome: Outcome,
+    /// Errors of a localized answer [m, rad].
+    pub errors: Option<(f64, f64)>,
+    /// Time to answer [ms].
+    pub time_ms: f64,
+}
+
+/// The figures EVAL.md asks for, per building and in total.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// Localizable queries scored.
+    pub n: usize,
+    /// Correct share [%].
+    pub correct_pct: f64,
+    /// Wrong share [%].
+    pub wrong_pct: f64,
+    /// Abstained share [%].
+    pub abstained_pct: f64,
+    /// correct / (correct + wrong); `None` without any localized answer.
+    pub precision: Option<f64>,
+    /// Median translation error of the correct answers [m].
+    pub median_translation_m: Option<f64>,
+    /// 95th percentile translation error of the correct answers [m].
+    pub p95_translation_m: Option<f64>,
+    /// Median rotation error of the correct answers [deg].
+    pub median_rotation_deg: Option<f64>,
+    /// 95th percentile rotation error of the correct answers [deg].
+    pub p95_rotation_deg: Option<f64>,
+    /// Median time per query [ms].
+    pub median_time_ms: Option<f64>,
+    /// 95th percentile time per query [ms].
+    pub p95_time_ms: Option<f64>,
+}
+
+/// The `q`-quantile (0..=1) of `values` by the nearest-rank method; `None` when empty.
+pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+    Some(sorted[rank - 1])
+}
+
+/// Summarises scored queries.
+pub fn summarize(scored: &[Scored]) -> Summary {
+    let n = scored.len();
+    let count = |o: Outcome| scored.iter().filter(|s| s.outcome == o).count();
+    let (correct, wrong, abstained) = (
+        count(Outcome::Correct),
+        count(Outcome::Wrong),
+        count(Outcome::Abstained),
+    );
+    let pct = |k: usize| {
+        if n == 0 {
+            0.0
+        } else {
+            100.0 * k as f64 / n as f64
+        }
+    };
+    let correct_errors: Vec<(f64, f64)> = scored
+        .iter()
+        .filter(|s| s.outcome == Outcome::Correct)
+        .filter_map(|s| s.errors)
+        .collect();
+    let translations: Vec<f64> = correct_errors.iter().map(|e| e.0).collect();
+    let rotations: Vec<f64> = correct_errors.iter().map(|e| e.1.to_degrees()).collect();
+    let times: Vec<f64> = scored.iter().map(|s| s.time_ms).collect();
+    Summary {
+        n,
+        correct_pct: pct(correct),
+        wrong_pct: pct(wrong),
+        abstained_pct: pct(abstained),
+        precision: (correct + wrong > 0).then(|| correct as f64 / (correct + wrong) as f64),
+        median_translation_m: quantile(&translations, 0.5),
+        p95_translation_m: quantile(&translations, 0.95),
+        median_rotation_deg: quantile(&rotations, 0.5),
+        p95_rotation_deg: quantile(&rotations, 0.95),
+        median_time_ms: quantile(&times, 0.5),
+        p95_time_ms: quantile(&times, 0.95),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::PI;
+
+    #[test]
+    fn tolerances_and_angle_wrap_around() {
+        let truth = pose2(1.0, 2.0, PI - 0.01);
+        // Across +-pi: 0.02 rad apart, correct.
+        let (o, e) = classify(Some(&pose2(1.0, 2.0, -PI + 0.01)), &truth);
+        assert_eq!(o, Outcome::Correct);
+        assert!((e.unwrap().1 - 0.02).abs() < 1e-9);
+        // Just outside 0.30 m.
+        assert_eq!(
+            classify(Some(&pose2(1.301, 2.0, PI - 0.01)), &truth).0,
+            Outcome::Wrong
+        );
+        assert_eq!(
+            classify(Some(&pose2(1.299, 2.0, PI - 0.01)), &truth).0,
+            Outcome::Correct
+        );
+        // Just outside 3 degrees.
+        let off = (3.01f64).to_radians();
+        assert_eq!(
+            classify(Some(&pose2(1.0, 2.0, PI - 0.01 - off)), &truth).0,
+            Outcome::Wrong
+        );
+        assert_eq!(classify(None, &truth).0, Outcome::Abstained);
+    }
+
+    #[test]
+    fn summary_of_known_outcomes() {
+        let s = |outcome, errors, time_ms| Scored {
+            outcome,
+            errors,
+            time_ms,
+        };
+        let scored = [
+            s(Outcome::Correct, Some((0.1, 0.01)), 10.0),
+            s(Outcome::Correct, Some((0.2, 0.02)), 20.0),
+            s(Outcome::Wrong, Some((5.0, 1.0)), 30.0),
+            s(Outcome::Abstained, None, 40.0),
+        ];
+        let summary = summarize(&scored);
+        assert_eq!(summary.n, 4);
+        assert_eq!(
+            (
+                summary.correct_pct,
+                summary.wrong_pct,
+                summary.abstained_pct
+            ),
+            (50.0, 25.0, 25.0)
+        );
+        assert!((summary.precision.unwrap() - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(summary.median_translation_m, Some(0.1));
+        assert_eq!(summary.median_time_ms, Some(20.0));
+        assert_eq!(summary.p95_time_ms, Some(40.0));
+        assert_eq!(summarize(&[]).precision, None);
+    }
+
+    #[test]
+    fn reads_the_cases_reference() {
+        let path = Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../shared/data/cases/intel/gt.csv"
+        ));
+        let refs = read_reference_csv(path).unwrap();
+        assert_eq!(refs.len(), 455);
+        assert_eq!(refs.iter().filter(|r| r.localizable).count(), 292);
+        assert!((refs[0].map_from_laser.translation.x - 13.0248).abs() < 1e-9);
+    }
+}
