@@ -28,6 +28,7 @@ pub mod keypoints;
 pub mod map;
 pub mod resample;
 pub mod scan;
+pub mod triangles;
 pub mod verify;
 
 pub use error::{ConfigError, Location, MapError, ReadError, ReadErrorKind, WriteError};

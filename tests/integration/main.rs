@@ -6,3 +6,4 @@ mod cif;
 mod common;
 mod map_server;
 mod rosbag;
+mod triangles;

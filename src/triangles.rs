@@ -1,0 +1,1195 @@
+//! Stage 4 of the CIF fast path: the map's keypoints indexed by triangles and pairs; scan keypoints ->
+//! matched triangles / pairs -> pose hypotheses `map_from_laser`.
+//!
+//! Paper, Sec. 3.3-3.4: a single CIF descriptor is not distinctive in a large map, so correspondences are
+//! proposed only for *triangles* of keypoints whose side lengths agree between scan and map (the geometric
+//! constraint: distances are invariant under the unknown congruence transformation), scored by the histogram
+//! intersection of the three descriptor pairs; the three correspondences fix the pose. Changes, each measured
+//! by the team on the Intel and ACES cases (the issue of this stage):
+//!
+//! - **Map keypoints from virtual scans.** The map is observed from free-space viewpoints on a regular lattice
+//!   by ray-casting full-circle virtual scans, which go through the *same* [`Resampler`], [`KeypointDetector`]
+//!   and [`CifExtractor`] as the real scans, so map and scan descriptors are measured the same way (a traced
+//!   contour has no viewpoint and no occlusion ends). Observations within `merge_radius_m` whose directions
+//!   agree are merged into one map keypoint.
+//! - **Wider triangles and a direction check.** Sides 1.5-15 m matched within 0.2 m instead of the paper's
+//!   3-10 m within 0.1 m, and every keypoint direction, measured in the triangle's own frame, must agree
+//!   within `direction_tolerance_rad`: it rejects most accidental side-length matches for free.
+//! - **Chirality.** The key of a triangle is its three sides in counter-clockwise order starting from the
+//!   shortest, not the sorted sides: a mirror image has the same sorted sides but the reverse cyclic order, and
+//!   is not congruent by a rotation. The cyclic order also fixes which vertex corresponds to which.
+//! - **Pairs.** A real scan holds a median of 9-12 keypoints and only 55-60 % of the queries have even one
+//!   triangle whose three keypoints are all in the map; two keypoints *with their directions* already fix a
+//!   pose, so matched pairs propose too.
+//! - **Co-visibility.** Only keypoints seen together from one virtual viewpoint form map triangles and pairs:
+//!   a real scan can only ever see such sets, and this bounds the index (a 2000-keypoint map does not give
+//!   `2000^3` triangles).
+//! - **Range queries.** Triangles are sorted by their quantised keys and pairs by distance, and looked up in
+//!   tolerance windows (falkolib's CCDA), never compared all against all.
+//!
+//! Hypotheses that agree within `cluster_distance_m` / `cluster_angle_rad` are merged; each keeps its best
+//! member and counts the votes.
+
+use crate::cif::{histogram_intersection, CifExtractor, Descriptor, DESCRIPTOR_LEN};
+use crate::error::ConfigError;
+use crate::geometry::{angle_diff, fit_rigid_weighted, wrap_angle, Pose2};
+use crate::keypoints::{KeypointDetector, KeypointKind};
+use crate::map::{CellState, DistanceField, OccupancyGrid};
+use crate::resample::Resampler;
+use crate::scan::Scan;
+use nalgebra::{Point2, Vector2};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::f64::consts::PI;
+use std::time::Instant;
+
+/// Settings of the triangle stage (map side and query side).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TriangleConfig {
+    /// Distance between virtual viewpoints on the lattice [m]. Default 0.5 (team measurement).
+    pub viewpoint_spacing_m: f64,
+    /// Smallest distance of a viewpoint from the nearest occupied cell [m]; viewpoints sit only on free
+    /// cells. Default 0.3 (a robot's laser is never inside a wall).
+    pub min_clearance_m: f64,
+    /// Beams of a virtual scan over the full circle. Default 720 (0.5 degree).
+    pub virtual_beams: usize,
+    /// Range limit of a virtual scan [m]; longer rays are no-return beams. Default 30.
+    pub virtual_range_max_m: f64,
+    /// Observations of the same keypoint from different viewpoints closer than this [m] (and with agreeing
+    /// directions) are merged. Default 0.2 (team measurement).
+    pub merge_radius_m: f64,
+    /// A merged map keypoint must have been seen from at least this many viewpoints; single sightings are
+    /// mostly raster artefacts of a grazing view. Default 2.
+    pub min_views: usize,
+    /// Shortest triangle side and pair distance [m]. Default 1.5 (team measurement; paper 3).
+    pub min_side_m: f64,
+    /// Longest triangle side and pair distance [m]. Default 15 (team measurement; paper 10).
+    pub max_side_m: f64,
+    /// Largest difference of a side or pair distance between scan and map [m]. Default 0.2 (team
+    /// measurement; paper 0.1).
+    pub side_tolerance_m: f64,
+    /// Largest difference of a keypoint direction between scan and map, in the triangle's or pair's own
+    /// frame [rad]. Default 20 degrees (Intel sweep: 10 / 15 / 20 degrees put a correct pose first for
+    /// 67.8 / 72.9 / 75.0 % of the queries).
+    pub direction_tolerance_rad: f64,
+    /// Map triangles: at most this many triangles per viewpoint, taken from its keypoints nearest the
+    /// viewpoint (a real scan sees mostly near keypoints). Bounds the index. Default 1000 (Intel: half the
+    /// triangles of 4000 or 20000 at the same recall).
+    pub max_triangles_per_view: usize,
+    /// Query: at most this many scan keypoints (the nearest to the laser) form triangles and pairs; bounds
+    /// the cubic number of scan triangles. Default 40.
+    pub max_scan_keypoints: usize,
+    /// Whether matched triangles propose hypotheses. Default true.
+    pub use_triangles: bool,
+    /// Whether matched keypoint pairs propose hypotheses. Default true (Intel: a pose within 0.3 m / 3
+    /// degrees among the hypotheses for 76 % of the queries from triangles alone, 87 % with pairs).
+    pub use_pairs: bool,
+    /// Hypotheses closer than this in translation [m] (and `cluster_angle_rad` in heading) are one.
+    /// Default 0.3.
+    pub cluster_distance_m: f64,
+    /// Hypotheses closer than this in heading [rad] (and `cluster_distance_m`) are one. Default 3 degrees.
+    pub cluster_angle_rad: f64,
+    /// At most this many hypotheses are returned. Default 50.
+    pub max_hypotheses: usize,
+}
+
+impl Default for TriangleConfig {
+    fn default() -> Self {
+        Self {
+            viewpoint_spacing_m: 0.5,
+            min_clearance_m: 0.3,
+            virtual_beams: 720,
+            virtual_range_max_m: 30.0,
+            merge_radius_m: 0.2,
+            min_views: 2,
+            min_side_m: 1.5,
+            max_side_m: 15.0,
+            side_tolerance_m: 0.2,
+            direction_tolerance_rad: 20f64.to_radians(),
+            max_triangles_per_view: 1000,
+            max_scan_keypoints: 40,
+            use_triangles: true,
+            use_pairs: true,
+            cluster_distance_m: 0.3,
+            cluster_angle_rad: 3f64.to_radians(),
+            max_hypotheses: 50,
+        }
+    }
+}
+
+impl TriangleConfig {
+    /// Checks every field; [`MapFeatures::build`] and [`MapFeatures::from_keypoints`] call this.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let err = |field, message: &str| {
+            Err(ConfigError {
+                field,
+                message: message.to_string(),
+            })
+        };
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !(positive(self.viewpoint_spacing_m) && self.viewpoint_spacing_m >= 1e-3) {
+            return err(
+                "viewpoint_spacing_m",
+                "must be a finite number of metres >= 0.001",
+            );
+        }
+        if !(self.min_clearance_m.is_finite() && self.min_clearance_m >= 0.0) {
+            return err("min_clearance_m", "must be a finite number of metres >= 0");
+        }
+        if !(8..=100_000).contains(&self.virtual_beams) {
+            return err("virtual_beams", "must be in 8..=100000");
+        }
+        if !(positive(self.virtual_range_max_m) && self.virtual_range_max_m <= 1000.0) {
+            return err("virtual_range_max_m", "must be in (0, 1000] metres");
+        }
+        if !(self.merge_radius_m.is_finite() && self.merge_radius_m >= 0.0) {
+            return err("merge_radius_m", "must be a finite number of metres >= 0");
+        }
+        if self.min_views == 0 {
+            return err("min_views", "must be at least 1");
+        }
+        if !(self.min_side_m.is_finite() && self.min_side_m >= 0.0) {
+            return err("min_side_m", "must be a finite number of metres >= 0");
+        }
+        if !(self.max_side_m.is_finite() && self.max_side_m > self.min_side_m) {
+            return err("max_side_m", "must be finite and larger than min_side_m");
+        }
+        if !(positive(self.side_tolerance_m) && self.side_tolerance_m < self.max_side_m) {
+            return err("side_tolerance_m", "must be positive and below max_side_m");
+        }
+        if !(positive(self.direction_tolerance_rad) && self.direction_tolerance_rad <= PI) {
+            return err("direction_tolerance_rad", "must be in (0, pi]");
+        }
+        if self.max_triangles_per_view > 10_000_000 {
+            return err("max_triangles_per_view", "must be at most 10000000");
+        }
+        if !(2..=1000).contains(&self.max_scan_keypoints) {
+            return err("max_scan_keypoints", "must be in 2..=1000");
+        }
+        if !(self.use_triangles || self.use_pairs) {
+            return err(
+                "use_triangles",
+                "at least one of use_triangles and use_pairs must be on",
+            );
+        }
+        if !(self.cluster_distance_m.is_finite() && self.cluster_distance_m >= 0.0) {
+            return err(
+                "cluster_distance_m",
+                "must be a finite number of metres >= 0",
+            );
+        }
+        if !(self.cluster_angle_rad.is_finite() && self.cluster_angle_rad >= 0.0) {
+            return err("cluster_angle_rad", "must be a finite angle >= 0");
+        }
+        if self.max_hypotheses == 0 {
+            return err("max_hypotheses", "must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// One keypoint of the map, in the map frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapKeypoint {
+    /// Position [m], map frame.
+    pub position_m: Point2<f64>,
+    /// Direction [rad], map frame (see [`crate::keypoints::Keypoint::direction_rad`]).
+    pub direction_rad: f64,
+    /// Corner or end, as detected in the kept observation.
+    pub kind: KeypointKind,
+    /// The CIF histograms of the kept observation.
+    pub histograms: [f64; DESCRIPTOR_LEN],
+    /// From how many viewpoints the keypoint was seen (1 for hand-made keypoints).
+    pub views: usize,
+}
+
+/// A map triangle in canonical order: vertices counter-clockwise, starting at the vertex where the shortest
+/// side starts, `sides_m[k] = |v_k v_{k+1}|`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct MapTriangle {
+    sides_m: [f32; 3],
+    vertices: [u32; 3],
+    /// Direction of vertex `k` relative to the side `v_k -> v_{k+1}` [rad].
+    relative_rad: [f32; 3],
+}
+
+/// A map keypoint pair `a < b`: distance and both directions relative to `a -> b`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct MapPair {
+    distance_m: f32,
+    ends: [u32; 2],
+    relative_rad: [f32; 2],
+}
+
+/// What proposed a hypothesis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum HypothesisSource {
+    /// Three keypoints matched as a triangle (the paper's constraint).
+    Triangle,
+    /// Two keypoints with their directions.
+    Pair,
+    /// Anything outside this stage (the branch-and-bound fallback uses the same type).
+    Other,
+}
+
+/// A candidate pose of the laser in the map, with where it came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Hypothesis {
+    /// The pose [m, rad]: maps laser-frame points into the map frame.
+    pub map_from_laser: Pose2,
+    /// Score of the best proposal in the cluster: the mean histogram intersection of its matched descriptor
+    /// pairs, in [0, 1] (paper, Sec. 3.3).
+    pub score: f64,
+    /// How many proposals (triangles and pairs) fell into the cluster [-]: a confidence.
+    pub votes: usize,
+    /// Sum of the scores of all proposals in the cluster [-]: the ranking key (a score-weighted vote).
+    pub support: f64,
+    /// What proposed the best member.
+    pub source: HypothesisSource,
+    /// The best member's correspondences: (index into the scan descriptors, index into
+    /// [`MapFeatures::keypoints`]).
+    pub correspondences: Vec<(usize, usize)>,
+}
+
+/// Counts and time of one [`MapFeatures::hypotheses_with_stats`] call.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct HypothesisStats {
+    /// Scan keypoints used (after `max_scan_keypoints`).
+    pub scan_keypoints: usize,
+    /// Scan triangles with all sides in range.
+    pub scan_triangles: usize,
+    /// Scan pairs with the distance in range.
+    pub scan_pairs: usize,
+    /// Map entries inspected in the tolerance windows.
+    pub lookups: usize,
+    /// Matches that passed sides and directions (each gives one proposal).
+    pub candidates: usize,
+    /// Clusters of proposals.
+    pub clusters: usize,
+    /// Hypotheses returned.
+    pub kept: usize,
+    /// Wall time [s].
+    pub time_s: f64,
+}
+
+/// Counts and time of the map side.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MapFeatureStats {
+    /// Virtual viewpoints used.
+    pub viewpoints: usize,
+    /// Keypoint observations over all virtual scans (before merging).
+    pub observations: usize,
+    /// Merged clusters before the `min_views` filter.
+    pub clusters: usize,
+    /// Map keypoints kept.
+    pub keypoints: usize,
+    /// Triangles indexed.
+    pub triangles: usize,
+    /// Pairs indexed.
+    pub pairs: usize,
+    /// Heap memory of the index [bytes] (keypoints, triangles, pairs).
+    pub memory_bytes: usize,
+    /// Wall time of the build [s].
+    pub time_s: f64,
+}
+
+/// The map side of the stage, built once and never mutated: merged map keypoints and their triangle and
+/// pair indices.
+#[derive(Debug, Clone)]
+pub struct MapFeatures {
+    config: TriangleConfig,
+    keypoints: Vec<MapKeypoint>,
+    /// Sorted by `(cell(s0), cell(s1), cell(s2))` with cells of `side_tolerance_m` (see [`quantise`]).
+    triangles: Vec<MapTriangle>,
+    /// Sorted by distance.
+    pairs: Vec<MapPair>,
+    stats: MapFeatureStats,
+}
+
+/// One keypoint seen in one virtual scan, in the map frame.
+#[derive(Debug, Clone, Copy)]
+struct Observation {
+    position_m: Point2<f64>,
+    direction_rad: f64,
+    kind: KeypointKind,
+    histograms: [f64; DESCRIPTOR_LEN],
+    viewpoint: u32,
+}
+
+impl MapFeatures {
+    /// Builds the map side: viewpoints on free cells every `viewpoint_spacing_m` with `min_clearance_m`,
+    /// a full-circle virtual scan from each (sphere tracing through the distance field), the same three
+    /// stages as the query, merging, then the co-visibility triangle and pair indices. Deterministic
+    /// (parallel over viewpoints, results kept in viewpoint order).
+    pub fn build(
+        grid: &OccupancyGrid,
+        resampler: &Resampler,
+        detector: &KeypointDetector,
+        extractor: &CifExtractor,
+        config: &TriangleConfig,
+    ) -> Result<Self, ConfigError> {
+        config.validate()?;
+        let start = Instant::now();
+        let field = grid.distance_field();
+        let viewpoints = viewpoints(grid, &field, config);
+        let per_view: Vec<Vec<Observation>> = viewpoints
+            .par_iter()
+            .enumerate()
+            .map(|(v, origin)| {
+                let scan = virtual_scan(grid, &field, origin, config);
+                let polylines = resampler.resample(&scan);
+                let keypoints = detector.detect(&polylines);
+                extractor
+                    .describe(&polylines, &keypoints)
+                    .into_iter()
+                    .map(|d| Observation {
+                        position_m: origin + d.keypoint.position_m.coords,
+                        direction_rad: d.keypoint.direction_rad,
+                        kind: d.keypoint.kind,
+                        histograms: d.histograms,
+                        viewpoint: v as u32,
+                    })
+                    .collect()
+            })
+            .collect();
+        let observations: Vec<Observation> = per_view.into_iter().flatten().collect();
+        let (keypoints, views, clusters) =
+            merge(&observations, viewpoints.len(), config, &viewpoints);
+        let mut features = Self::assemble(keypoints, &views, config);
+        features.stats.viewpoints = viewpoints.len();
+        features.stats.observations = observations.len();
+        features.stats.clusters = clusters;
+        features.stats.time_s = start.elapsed().as_secs_f64();
+        Ok(features)
+    }
+
+    /// Builds the index from given map keypoints; `views[v]` lists the keypoints seen together from one
+    /// viewpoint `v` (triangles and pairs are formed only inside a view; indices out of range are ignored).
+    pub fn from_keypoints(
+        keypoints: Vec<MapKeypoint>,
+        views: &[Vec<usize>],
+        config: &TriangleConfig,
+    ) -> Result<Self, ConfigError> {
+        config.validate()?;
+        let start = Instant::now();
+        let n = keypoints.len();
+        let views: Vec<(Point2<f64>, Vec<usize>)> = views
+            .iter()
+            .map(|v| {
+                let ids: Vec<usize> = v.iter().copied().filter(|&i| i < n).collect();
+                let centre = ids
+                    .iter()
+                    .fold(Vector2::zeros(), |s, &i| s + keypoints[i].position_m.coords)
+                    / ids.len().max(1) as f64;
+                (Point2::from(centre), ids)
+            })
+            .collect();
+        let mut features = Self::assemble(keypoints, &views, config);
+        features.stats.observations = n;
+        features.stats.clusters = n;
+        features.stats.time_s = start.elapsed().as_secs_f64();
+        Ok(features)
+    }
+
+    fn assemble(
+        keypoints: Vec<MapKeypoint>,
+        views: &[(Point2<f64>, Vec<usize>)],
+        config: &TriangleConfig,
+    ) -> Self {
+        let (min, max) = (config.min_side_m, config.max_side_m);
+        let in_range = |d: f64| (min..=max).contains(&d);
+        let dist = |a: usize, b: usize| (keypoints[a].position_m - keypoints[b].position_m).norm();
+        // Pairs: every in-range pair seen together from some viewpoint, once.
+        let mut pair_ids: Vec<(u32, u32)> = Vec::new();
+        let mut triple_ids: Vec<[u32; 3]> = Vec::new();
+        for (origin, ids) in views {
+            let mut ids = ids.clone();
+            ids.sort_unstable();
+            ids.dedup();
+            // Nearest keypoints first: the per-view triangle cap keeps what a real scan would see.
+            ids.sort_by(|&a, &b| {
+                let da = (keypoints[a].position_m - origin).norm_squared();
+                let db = (keypoints[b].position_m - origin).norm_squared();
+                da.total_cmp(&db).then(a.cmp(&b))
+            });
+            for (x, &a) in ids.iter().enumerate() {
+                for &b in &ids[x + 1..] {
+                    if in_range(dist(a, b)) {
+                        pair_ids.push((a.min(b) as u32, a.max(b) as u32));
+                    }
+                }
+            }
+            let mut budget = config.max_triangles_per_view;
+            'view: for z in 2..ids.len() {
+                for y in 1..z {
+                    if !in_range(dist(ids[y], ids[z])) {
+                        continue;
+                    }
+                    for x in 0..y {
+                        if budget == 0 {
+                            break 'view;
+                        }
+                        if in_range(dist(ids[x], ids[y])) && in_range(dist(ids[x], ids[z])) {
+                            let mut t = [ids[x] as u32, ids[y] as u32, ids[z] as u32];
+                            t.sort_unstable();
+                            triple_ids.push(t);
+                            budget -= 1;
+                        }
+                    }
+                }
+            }
+        }
+        pair_ids.sort_unstable();
+        pair_ids.dedup();
+        triple_ids.sort_unstable();
+        triple_ids.dedup();
+
+        let points: Vec<Point2<f64>> = keypoints.iter().map(|k| k.position_m).collect();
+        let dirs: Vec<f64> = keypoints.iter().map(|k| k.direction_rad).collect();
+        let mut pairs: Vec<MapPair> = pair_ids
+            .iter()
+            .map(|&(a, b)| {
+                let (d, ra, rb) = pair_invariants(
+                    &points[a as usize],
+                    dirs[a as usize],
+                    &points[b as usize],
+                    dirs[b as usize],
+                );
+                MapPair {
+                    distance_m: d as f32,
+                    ends: [a, b],
+                    relative_rad: [ra as f32, rb as f32],
+                }
+            })
+            .collect();
+        pairs.sort_by(|a, b| {
+            a.distance_m
+                .total_cmp(&b.distance_m)
+                .then(a.ends.cmp(&b.ends))
+        });
+
+        let cell = config.side_tolerance_m;
+        let mut triangles: Vec<(MapTriangle, [i32; 3])> = triple_ids
+            .iter()
+            .filter_map(|t| {
+                let v = t.map(|i| i as usize);
+                let canon = canonical(&[points[v[0]], points[v[1]], points[v[2]]])?;
+                let vertices = canon.order.map(|k| t[k]);
+                let relative = triangle_relative(&canon, &[dirs[v[0]], dirs[v[1]], dirs[v[2]]]);
+                let tri = MapTriangle {
+                    sides_m: canon.sides_m.map(|s| s as f32),
+                    vertices,
+                    relative_rad: relative.map(|r| r as f32),
+                };
+                let key = tri.sides_m.map(|s| quantise(s as f64, cell));
+                Some((tri, key))
+            })
+            .collect();
+        triangles.sort_by(|a, b| a.1.cmp(&b.1).then(a.0.vertices.cmp(&b.0.vertices)));
+        let mut triangles: Vec<MapTriangle> = triangles.into_iter().map(|(t, _)| t).collect();
+        triangles.shrink_to_fit();
+        pairs.shrink_to_fit();
+        let memory_bytes = keypoints.capacity() * std::mem::size_of::<MapKeypoint>()
+            + triangles.capacity() * std::mem::size_of::<MapTriangle>()
+            + pairs.capacity() * std::mem::size_of::<MapPair>();
+        let stats = MapFeatureStats {
+            keypoints: keypoints.len(),
+            triangles: triangles.len(),
+            pairs: pairs.len(),
+            memory_bytes,
+            ..Default::default()
+        };
+        Self {
+            config: *config,
+            keypoints,
+            triangles,
+            pairs,
+            stats,
+        }
+    }
+
+    /// The settings in use.
+    pub fn config(&self) -> &TriangleConfig {
+        &self.config
+    }
+
+    /// The same index proposing only from the chosen sources (query-time switch; consumes `self`, so a
+    /// built index is still never changed behind a user's back). Errors when both are off.
+    pub fn with_sources(
+        mut self,
+        use_triangles: bool,
+        use_pairs: bool,
+    ) -> Result<Self, ConfigError> {
+        let config = TriangleConfig {
+            use_triangles,
+            use_pairs,
+            ..self.config
+        };
+        config.validate()?;
+        self.config = config;
+        Ok(self)
+    }
+
+    /// The merged map keypoints, map frame.
+    pub fn keypoints(&self) -> &[MapKeypoint] {
+        &self.keypoints
+    }
+
+    /// Counts, memory and build time.
+    pub fn stats(&self) -> &MapFeatureStats {
+        &self.stats
+    }
+
+    /// Query: pose hypotheses for a scan from its descriptors (laser frame), best first, at most
+    /// `max_hypotheses`.
+    pub fn hypotheses(&self, scan_descriptors: &[Descriptor]) -> Vec<Hypothesis> {
+        self.hypotheses_with_stats(scan_descriptors).0
+    }
+
+    /// [`MapFeatures::hypotheses`] with counts and timing.
+    pub fn hypotheses_with_stats(
+        &self,
+        scan_descriptors: &[Descriptor],
+    ) -> (Vec<Hypothesis>, HypothesisStats) {
+        let start = Instant::now();
+        let c = &self.config;
+        let mut stats = HypothesisStats::default();
+        // The nearest keypoints are the best measured; the cap bounds the cubic triangle count.
+        let mut used: Vec<usize> = (0..scan_descriptors.len())
+            .filter(|&i| {
+                let k = &scan_descriptors[i].keypoint;
+                k.position_m.x.is_finite()
+                    && k.position_m.y.is_finite()
+                    && k.direction_rad.is_finite()
+            })
+            .collect();
+        used.sort_by(|&a, &b| {
+            let da = scan_descriptors[a]
+                .keypoint
+                .position_m
+                .coords
+                .norm_squared();
+            let db = scan_descriptors[b]
+                .keypoint
+                .position_m
+                .coords
+                .norm_squared();
+            da.total_cmp(&db).then(a.cmp(&b))
+        });
+        used.truncate(c.max_scan_keypoints);
+        used.sort_unstable();
+        stats.scan_keypoints = used.len();
+        let point = |i: usize| scan_descriptors[i].keypoint.position_m;
+        let dir = |i: usize| scan_descriptors[i].keypoint.direction_rad;
+        let in_range = |d: f64| (c.min_side_m..=c.max_side_m).contains(&d);
+        let tol = c.side_tolerance_m;
+        let dtol = c.direction_tolerance_rad;
+        let mut proposals: Vec<Proposal> = Vec::new();
+
+        if c.use_triangles {
+            for z in 2..used.len() {
+                for y in 1..z {
+                    if !in_range((point(used[y]) - point(used[z])).norm()) {
+                        continue;
+                    }
+                    for x in 0..y {
+                        let ids = [used[x], used[y], used[z]];
+                        let pts = ids.map(point);
+                        if !(in_range((pts[0] - pts[1]).norm())
+                            && in_range((pts[0] - pts[2]).norm()))
+                        {
+                            continue;
+                        }
+                        let Some(canon) = canonical(&pts) else {
+                            continue;
+                        };
+                        stats.scan_triangles += 1;
+                        self.match_triangle(
+                            scan_descriptors,
+                            &ids,
+                            &canon,
+                            &mut proposals,
+                            &mut stats,
+                        );
+                    }
+                }
+            }
+        }
+
+        if c.use_pairs {
+            for x in 0..used.len() {
+                for y in x + 1..used.len() {
+                    let (a, b) = (used[x], used[y]);
+                    let d = (point(a) - point(b)).norm();
+                    if !in_range(d) {
+                        continue;
+                    }
+                    stats.scan_pairs += 1;
+                    let lo = self
+                        .pairs
+                        .partition_point(|p| (p.distance_m as f64) < d - tol);
+                    for pair in self.pairs[lo..].iter() {
+                        if pair.distance_m as f64 > d + tol {
+                            break;
+                        }
+                        stats.lookups += 1;
+                        // The map pair is stored one way round; try both orders of the scan pair.
+                        for (s, t) in [(a, b), (b, a)] {
+                            let (_, rs, rt) = pair_invariants(&point(s), dir(s), &point(t), dir(t));
+                            if angle_diff(rs, pair.relative_rad[0] as f64).abs() > dtol
+                                || angle_diff(rt, pair.relative_rad[1] as f64).abs() > dtol
+                            {
+                                continue;
+                            }
+                            let m = pair.ends.map(|e| e as usize);
+                            let Some(map_from_laser) = fit_rigid_weighted(
+                                &[point(s), point(t)],
+                                &[
+                                    self.keypoints[m[0]].position_m,
+                                    self.keypoints[m[1]].position_m,
+                                ],
+                                &[1.0, 1.0],
+                            ) else {
+                                continue;
+                            };
+                            // The fit uses the points only; the directions must agree with its rotation too.
+                            let theta = map_from_laser.rotation.angle();
+                            if angle_diff(dir(s) + theta, self.keypoints[m[0]].direction_rad).abs()
+                                > dtol
+                                || angle_diff(dir(t) + theta, self.keypoints[m[1]].direction_rad)
+                                    .abs()
+                                    > dtol
+                            {
+                                continue;
+                            }
+                            stats.candidates += 1;
+                            // Sec. 3.3: the descriptors decide how much a geometric match is worth.
+                            let score = 0.5
+                                * (histogram_intersection(
+                                    &scan_descriptors[s].histograms,
+                                    &self.keypoints[m[0]].histograms,
+                                ) + histogram_intersection(
+                                    &scan_descriptors[t].histograms,
+                                    &self.keypoints[m[1]].histograms,
+                                ));
+                            proposals.push(Proposal {
+                                map_from_laser,
+                                score,
+                                source: HypothesisSource::Pair,
+                                correspondences: [(s, m[0]), (t, m[1]), (usize::MAX, usize::MAX)],
+                            });
+                        }
+                    }
+                }
+            }
+        }
+
+        let mut hypotheses = cluster(proposals, c);
+        stats.clusters = hypotheses.len();
+        hypotheses.truncate(c.max_hypotheses);
+        stats.kept = hypotheses.len();
+        stats.time_s = start.elapsed().as_secs_f64();
+        (hypotheses, stats)
+    }
+
+    /// The sort key of a map triangle: its quantised sides. Computed from the stored `f32` sides both when
+    /// sorting and when searching, so the two always agree.
+    fn cell_of(&self, t: &MapTriangle) -> [i32; 3] {
+        t.sides_m
+            .map(|s| quantise(s as f64, self.config.side_tolerance_m))
+    }
+
+    /// Looks one scan triangle up in the index and appends the proposals of the matches.
+    fn match_triangle(
+        &self,
+        scan: &[Descriptor],
+        ids: &[usize; 3],
+        canon: &Canonical,
+        proposals: &mut Vec<Proposal>,
+        stats: &mut HypothesisStats,
+    ) {
+        let c = &self.config;
+        let tol = c.side_tolerance_m;
+        let dirs = ids.map(|i| scan[i].keypoint.direction_rad);
+        // Which side is shortest can differ between scan and map when two sides are within tolerance:
+        // every cyclic rotation whose first side could be the shortest is looked up.
+        let shortest = canon.sides_m[0];
+        for rot in 0..3 {
+            let sides = [0, 1, 2].map(|k| canon.sides_m[(k + rot) % 3]);
+            if sides[0] > shortest + 2.0 * tol {
+                continue;
+            }
+            let order = [0, 1, 2].map(|k| canon.order[(k + rot) % 3]);
+            let rotated = Canonical {
+                sides_m: sides,
+                order,
+                points: [0, 1, 2].map(|k| canon.points[(k + rot) % 3]),
+            };
+            let relative = triangle_relative(&rotated, &[dirs[0], dirs[1], dirs[2]]);
+            let lo = sides.map(|s| quantise(s - tol, tol));
+            let hi = sides.map(|s| quantise(s + tol, tol));
+            for c0 in lo[0]..=hi[0] {
+                for c1 in lo[1]..=hi[1] {
+                    let from = self
+                        .triangles
+                        .partition_point(|t| self.cell_of(t) < [c0, c1, lo[2]]);
+                    let to = self
+                        .triangles
+                        .partition_point(|t| self.cell_of(t) <= [c0, c1, hi[2]]);
+                    for tri in &self.triangles[from..to] {
+                        stats.lookups += 1;
+                        if (0..3).any(|k| (tri.sides_m[k] as f64 - sides[k]).abs() > tol) {
+                            continue;
+                        }
+                        // Directions in the triangle's own frame: invariant, and a cheap veto.
+                        if (0..3).any(|k| {
+                            angle_diff(relative[k], tri.relative_rad[k] as f64).abs()
+                                > c.direction_tolerance_rad
+                        }) {
+                            continue;
+                        }
+                        let scan_ids = order.map(|k| ids[k]);
+                        let map_ids = tri.vertices.map(|v| v as usize);
+                        let source = rotated.points;
+                        let target = map_ids.map(|m| self.keypoints[m].position_m);
+                        let Some(map_from_laser) = fit_rigid_weighted(&source, &target, &[1.0; 3])
+                        else {
+                            continue;
+                        };
+                        stats.candidates += 1;
+                        // Sec. 3.3: the triangle's score is the histogram intersection of its three
+                        // descriptor pairs (mean, so triangles and pairs share one scale).
+                        let score = (0..3)
+                            .map(|k| {
+                                histogram_intersection(
+                                    &scan[scan_ids[k]].histograms,
+                                    &self.keypoints[map_ids[k]].histograms,
+                                )
+                            })
+                            .sum::<f64>()
+                            / 3.0;
+                        proposals.push(Proposal {
+                            map_from_laser,
+                            score,
+                            source: HypothesisSource::Triangle,
+                            correspondences: [0, 1, 2].map(|k| (scan_ids[k], map_ids[k])),
+                        });
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One matched triangle or pair before clustering.
+#[derive(Debug, Clone, Copy)]
+struct Proposal {
+    map_from_laser: Pose2,
+    score: f64,
+    source: HypothesisSource,
+    /// Pairs fill two entries; the third is `usize::MAX`.
+    correspondences: [(usize, usize); 3],
+}
+
+/// Greedy clustering: best proposals first, each joins the first earlier cluster within the tolerances.
+fn cluster(mut proposals: Vec<Proposal>, c: &TriangleConfig) -> Vec<Hypothesis> {
+    proposals.sort_by(|a, b| {
+        b.score.total_cmp(&a.score).then_with(|| {
+            let (ta, tb) = (
+                a.map_from_laser.translation.vector,
+                b.map_from_laser.translation.vector,
+            );
+            ta.x.total_cmp(&tb.x)
+                .then(ta.y.total_cmp(&tb.y))
+                .then(a.correspondences.cmp(&b.correspondences))
+        })
+    });
+    let cell = c.cluster_distance_m.max(1e-3);
+    let key = |p: &Pose2| {
+        (
+            (p.translation.x / cell).floor() as i64,
+            (p.translation.y / cell).floor() as i64,
+        )
+    };
+    let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+    let mut out: Vec<Hypothesis> = Vec::new();
+    for p in proposals {
+        let (kx, ky) = key(&p.map_from_laser);
+        let mut found = None;
+        'search: for dx in -1..=1 {
+            for dy in -1..=1 {
+                if let Some(list) = grid.get(&(kx + dx, ky + dy)) {
+                    for &h in list {
+                        let q = &out[h].map_from_laser;
+                        let dt =
+                            (q.translation.vector - p.map_from_laser.translation.vector).norm();
+                        let dr =
+                            angle_diff(q.rotation.angle(), p.map_from_laser.rotation.angle()).abs();
+                        if dt <= c.cluster_distance_m && dr <= c.cluster_angle_rad {
+                            found = Some(h);
+                            break 'search;
+                        }
+                    }
+                }
+            }
+        }
+        match found {
+            Some(h) => {
+                out[h].votes += 1;
+                out[h].support += p.score;
+            }
+            None => {
+                grid.entry((kx, ky)).or_default().push(out.len());
+                out.push(Hypothesis {
+                    map_from_laser: p.map_from_laser,
+                    score: p.score,
+                    votes: 1,
+                    support: p.score,
+                    source: p.source,
+                    correspondences: p
+                        .correspondences
+                        .iter()
+                        .copied()
+                        .filter(|&(s, _)| s != usize::MAX)
+                        .collect(),
+                });
+            }
+        }
+    }
+    // Ranking by support: a pose that many independent triangles and pairs agree on beats one lucky match.
+    // On Intel, ranking by support puts a correct pose first for 75.7 % of the localizable queries, by the
+    // best score alone 20.5 % (pairs with two perfect-looking descriptors are common), by votes 71.9 %.
+    out.sort_by(|a, b| {
+        b.support
+            .total_cmp(&a.support)
+            .then(b.score.total_cmp(&a.score))
+            .then(b.votes.cmp(&a.votes))
+    });
+    out
+}
+
+/// A triangle in canonical order (see [`MapTriangle`]).
+#[derive(Debug, Clone, Copy)]
+struct Canonical {
+    sides_m: [f64; 3],
+    /// `order[k]` is the input index of canonical vertex `k`.
+    order: [usize; 3],
+    points: [Point2<f64>; 3],
+}
+
+/// Counter-clockwise order starting at the vertex that begins the shortest side; `None` for (near)
+/// collinear points, whose orientation is not defined.
+fn canonical(p: &[Point2<f64>; 3]) -> Option<Canonical> {
+    let cross = (p[1] - p[0]).perp(&(p[2] - p[0]));
+    let scale = (p[1] - p[0]).norm() * (p[2] - p[0]).norm();
+    if !cross.is_finite() || cross.abs() <= 1e-3 * scale {
+        return None;
+    }
+    let ccw = if cross > 0.0 { [0, 1, 2] } else { [0, 2, 1] };
+    let side = |k: usize| (p[ccw[(k + 1) % 3]] - p[ccw[k]]).norm();
+    let sides = [side(0), side(1), side(2)];
+    let first = (0..3)
+        .min_by(|&a, &b| sides[a].total_cmp(&sides[b]))
+        .unwrap_or(0);
+    let order = [0, 1, 2].map(|k| ccw[(first + k) % 3]);
+    Some(Canonical {
+        sides_m: [0, 1, 2].map(|k| sides[(first + k) % 3]),
+        order,
+        points: order.map(|i| p[i]),
+    })
+}
+
+/// Direction of each canonical vertex relative to its outgoing side [rad]; `dirs` in input order.
+fn triangle_relative(canon: &Canonical, dirs: &[f64; 3]) -> [f64; 3] {
+    [0, 1, 2].map(|k| {
+        let e = canon.points[(k + 1) % 3] - canon.points[k];
+        wrap_angle(dirs[canon.order[k]] - e.y.atan2(e.x))
+    })
+}
+
+/// Distance of a pair and both directions relative to the segment `a -> b` [m, rad].
+fn pair_invariants(a: &Point2<f64>, dir_a: f64, b: &Point2<f64>, dir_b: f64) -> (f64, f64, f64) {
+    let e = b - a;
+    let base = e.y.atan2(e.x);
+    (e.norm(), wrap_angle(dir_a - base), wrap_angle(dir_b - base))
+}
+
+fn quantise(x: f64, cell: f64) -> i32 {
+    (x / cell).floor().clamp(-1e9, 1e9) as i32
+}
+
+/// Viewpoints: free cells on a lattice of `viewpoint_spacing_m` with at least `min_clearance_m` to the
+/// nearest occupied cell, map frame, row by row from the bottom.
+fn viewpoints(grid: &OccupancyGrid, field: &DistanceField, c: &TriangleConfig) -> Vec<Point2<f64>> {
+    let step = ((c.viewpoint_spacing_m / grid.resolution_m()).round() as usize).max(1);
+    let mut out = Vec::new();
+    for row in (step / 2..grid.height()).step_by(step) {
+        for col in (step / 2..grid.width()).step_by(step) {
+            let cell = crate::map::Cell { col, row };
+            if grid.state(cell) != CellState::Free {
+                continue;
+            }
+            if field
+                .at_cell(cell)
+                .is_some_and(|d| d as f64 >= c.min_clearance_m)
+            {
+                out.push(grid.cell_center(cell));
+            }
+        }
+    }
+    out
+}
+
+/// A full-circle virtual scan from `origin` (laser frame = map axes at `origin`): `virtual_beams` beams from
+/// -pi, counter-clockwise. Each ray is sphere-traced through the distance field: a step of the distance to
+/// the nearest occupied cell less a cell diagonal can never jump over a wall, and the ray stops in the first
+/// occupied cell (distance 0). Rays that leave the grid or exceed the range limit are no-return beams.
+pub fn virtual_scan(
+    grid: &OccupancyGrid,
+    field: &DistanceField,
+    origin: &Point2<f64>,
+    c: &TriangleConfig,
+) -> Scan {
+    let n = c.virtual_beams;
+    let increment = 2.0 * PI / n as f64;
+    let ranges = (0..n)
+        .map(|i| {
+            let a = -PI + i as f64 * increment;
+            cast(field, grid.resolution_m(), origin, a, c.virtual_range_max_m)
+                .map_or(f32::INFINITY, |r| r as f32)
+        })
+        .collect();
+    Scan {
+        stamp_s: 0.0,
+        angle_min_rad: -PI,
+        angle_increment_rad: increment,
+        range_min_m: 0.0,
+        range_max_m: c.virtual_range_max_m,
+        ranges_m: ranges,
+    }
+}
+
+/// Range [m] of the first occupied cell along a ray, by sphere tracing.
+fn cast(
+    field: &DistanceField,
+    res: f64,
+    origin: &Point2<f64>,
+    angle: f64,
+    range_max_m: f64,
+) -> Option<f64> {
+    let u = Vector2::new(angle.cos(), angle.sin());
+    let min_step = 0.5 * res;
+    let mut t = 0.0;
+    while t <= range_max_m {
+        let d = field.at_point(&(origin + u * t))? as f64;
+        if d <= 0.0 {
+            return Some(t);
+        }
+        t += (d - 1.5 * res).max(min_step);
+    }
+    None
+}
+
+/// Merges observations: seeds in order of support (direction-compatible observations within
+/// `merge_radius_m`), each absorbing the unassigned compatible ones within the radius. The kept observation
+/// of a cluster is the member nearest the cluster mean (its position, direction and histograms stay
+/// together, so the descriptor is one that was really measured there). Returns the keypoints with
+/// `min_views` viewpoints, the views (viewpoint position, its keypoints) and the cluster count.
+#[allow(clippy::type_complexity)]
+fn merge(
+    obs: &[Observation],
+    viewpoint_count: usize,
+    c: &TriangleConfig,
+    viewpoints: &[Point2<f64>],
+) -> (Vec<MapKeypoint>, Vec<(Point2<f64>, Vec<usize>)>, usize) {
+    let r = c.merge_radius_m.max(1e-6);
+    let r2 = r * r;
+    let key = |p: &Point2<f64>| ((p.x / r).floor() as i64, (p.y / r).floor() as i64);
+    let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+    for (i, o) in obs.iter().enumerate() {
+        grid.entry(key(&o.position_m)).or_default().push(i);
+    }
+    let compatible = |i: usize, j: usize| {
+        (obs[i].position_m - obs[j].position_m).norm_squared() <= r2
+            && angle_diff(obs[i].direction_rad, obs[j].direction_rad).abs()
+                <= c.direction_tolerance_rad
+    };
+    let neighbours = |i: usize, out: &mut Vec<usize>| {
+        out.clear();
+        let (kx, ky) = key(&obs[i].position_m);
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                if let Some(list) = grid.get(&(kx + dx, ky + dy)) {
+                    out.extend(list.iter().copied().filter(|&j| compatible(i, j)));
+                }
+            }
+        }
+    };
+    let support: Vec<usize> = (0..obs.len())
+        .into_par_iter()
+        .map(|i| {
+            let mut v = Vec::new();
+            neighbours(i, &mut v);
+            v.len()
+        })
+        .collect();
+    let mut order: Vec<usize> = (0..obs.len()).collect();
+    order.sort_by(|&a, &b| support[b].cmp(&support[a]).then(a.cmp(&b)));
+    let mut assigned = vec![false; obs.len()];
+    let mut members = Vec::new();
+    let mut keypoints = Vec::new();
+    let mut view_lists: Vec<Vec<usize>> = vec![Vec::new(); viewpoint_count];
+    let mut clusters = 0;
+    for &seed in &order {
+        if assigned[seed] {
+            continue;
+        }
+        neighbours(seed, &mut members);
+        members.retain(|&j| !assigned[j]);
+        members.sort_unstable();
+        for &j in &members {
+            assigned[j] = true;
+        }
+        clusters += 1;
+        let mut seen: Vec<u32> = members.iter().map(|&j| obs[j].viewpoint).collect();
+        seen.sort_unstable();
+        seen.dedup();
+        if seen.len() < c.min_views {
+            continue;
+        }
+        let mean = members
+            .iter()
+            .fold(Vector2::zeros(), |s, &j| s + obs[j].position_m.coords)
+            / members.len() as f64;
+        let kept = members
+            .iter()
+            .copied()
+            .min_by(|&a, &b| {
+                let da = (obs[a].position_m.coords - mean).norm_squared();
+                let db = (obs[b].position_m.coords - mean).norm_squared();
+                da.total_cmp(&db).then(a.cmp(&b))
+            })
+            .unwrap_or(seed);
+        let o = &obs[kept];
+        let id = keypoints.len();
+        for &v in &seen {
+            view_lists[v as usize].push(id);
+        }
+        keypoints.push(MapKeypoint {
+            position_m: o.position_m,
+            direction_rad: o.direction_rad,
+            kind: o.kind,
+            histograms: o.histograms,
+            views: seen.len(),
+        });
+    }
+    let views = viewpoints.iter().copied().zip(view_lists).collect();
+    (keypoints, views, clusters)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose2;
+    use crate::map::{Cell, FREE, OCCUPIED};
+
+    fn pt(x: f64, y: f64) -> Point2<f64> {
+        Point2::new(x, y)
+    }
+
+    #[test]
+    fn canonical_order_is_rotation_invariant_and_keeps_chirality() {
+        let tri = [pt(0.0, 0.0), pt(3.0, 0.0), pt(0.5, 5.0)];
+        let a = canonical(&tri).unwrap();
+        // Counter-clockwise, shortest side first.
+        assert!(a.sides_m[0] <= a.sides_m[1] && a.sides_m[0] <= a.sides_m[2]);
+        assert!((a.points[1] - a.points[0]).perp(&(a.points[2] - a.points[0])) > 0.0);
+        let moved = pose2(4.0, -2.0, 2.1);
+        for perm in [[0, 1, 2], [2, 0, 1], [1, 0, 2], [0, 2, 1]] {
+            let b = canonical(&perm.map(|i| moved * tri[i])).unwrap();
+            for k in 0..3 {
+                assert!((a.sides_m[k] - b.sides_m[k]).abs() < 1e-12);
+                assert_eq!(perm[b.order[k]], a.order[k]);
+            }
+        }
+        // The mirror image has the same sorted sides but not the same cyclic order.
+        let m = canonical(&tri.map(|p| pt(p.x, -p.y))).unwrap();
+        assert!((m.sides_m[0] - a.sides_m[0]).abs() < 1e-12);
+        assert!((m.sides_m[1] - a.sides_m[2]).abs() < 1e-12);
+        assert!((m.sides_m[1] - a.sides_m[1]).abs() > 0.5);
+        assert!(canonical(&[pt(0.0, 0.0), pt(1.0, 1.0), pt(2.0, 2.0)]).is_none());
+    }
+
+    #[test]
+    fn sphere_traced_virtual_scan_hits_the_walls_of_a_box() {
+        // 10 x 6 m box, walls one cell thick on the border, free inside.
+        let (w, h, res) = (200, 120, 0.05);
+        let mut grid = OccupancyGrid::filled(w, h, res, pose2(-1.0, 2.0, 0.0), FREE).unwrap();
+        for col in 0..w {
+            grid.set(Cell { col, row: 0 }, OCCUPIED);
+            grid.set(Cell { col, row: h - 1 }, OCCUPIED);
+        }
+        for row in 0..h {
+            grid.set(Cell { col: 0, row }, OCCUPIED);
+            grid.set(Cell { col: w - 1, row }, OCCUPIED);
+        }
+        let field = grid.distance_field();
+        let config = TriangleConfig {
+            virtual_beams: 360,
+            ..Default::default()
+        };
+        let origin = pt(2.0, 4.5);
+        let scan = virtual_scan(&grid, &field, &origin, &config);
+        assert_eq!(scan.len(), 360);
+        // The inner faces of the walls: x = -0.95 and 8.95, y = 2.05 and 7.95.
+        for (i, &r) in scan.ranges_m.iter().enumerate() {
+            let a = scan.beam_angle(i);
+            let (c, s) = (a.cos(), a.sin());
+            let tx = if c > 1e-9 {
+                (8.95 - 2.0) / c
+            } else if c < -1e-9 {
+                (-0.95 - 2.0) / c
+            } else {
+                f64::INFINITY
+            };
+            let ty = if s > 1e-9 {
+                (7.95 - 4.5) / s
+            } else if s < -1e-9 {
+                (2.05 - 4.5) / s
+            } else {
+                f64::INFINITY
+            };
+            let expected = tx.min(ty);
+            assert!(
+                (r as f64 - expected).abs() < 0.06,
+                "beam {i}: {r} vs {expected}"
+            );
+        }
+        // Viewpoints keep their clearance and sit on the lattice.
+        let vps = viewpoints(&grid, &field, &config);
+        assert!(!vps.is_empty());
+        assert!(vps.iter().all(|v| field.at_point(v).unwrap() as f64 >= 0.3));
+    }
+
+    #[test]
+    fn quantised_windows_cover_the_tolerance() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let tol = 0.2;
+        for _ in 0..10_000 {
+            // A stored side within tolerance of the query side always lies in the searched cells.
+            let query = rng.random_range(1.5..15.0);
+            let stored = (query + rng.random_range(-tol..=tol)) as f32 as f64;
+            if (stored - query).abs() > tol {
+                continue;
+            }
+            let c = quantise(stored, tol);
+            assert!(quantise(query - tol, tol) <= c && c <= quantise(query + tol, tol));
+        }
+        let (d, ra, rb) = pair_invariants(&pt(0.0, 0.0), 0.5, &pt(0.0, 2.0), -1.0);
+        assert!((d - 2.0).abs() < 1e-12);
+        assert!((ra - (0.5 - PI / 2.0)).abs() < 1e-12 && (rb - (-1.0 - PI / 2.0)).abs() < 1e-12);
+    }
+}
