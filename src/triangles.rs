@@ -630,14 +630,17 @@ impl MapFeatures {
                     let lo = self
                         .pairs
                         .partition_point(|p| (p.distance_m as f64) < d - tol);
+                    // The map pair is stored one way round; both orders of the scan pair are tried.
+                    let orders = [(a, b), (b, a)].map(|(s, t)| {
+                        let (_, rs, rt) = pair_invariants(&point(s), dir(s), &point(t), dir(t));
+                        (s, t, rs, rt)
+                    });
                     for pair in self.pairs[lo..].iter() {
                         if pair.distance_m as f64 > d + tol {
                             break;
                         }
                         stats.lookups += 1;
-                        // The map pair is stored one way round; try both orders of the scan pair.
-                        for (s, t) in [(a, b), (b, a)] {
-                            let (_, rs, rt) = pair_invariants(&point(s), dir(s), &point(t), dir(t));
+                        for &(s, t, rs, rt) in &orders {
                             if angle_diff(rs, pair.relative_rad[0] as f64).abs() > dtol
                                 || angle_diff(rt, pair.relative_rad[1] as f64).abs() > dtol
                             {
