@@ -603,16 +603,16 @@ fn sweep_triangle_settings_on_intel() {
             },
         ),
         (
-            "direction 20",
+            "direction 15",
             TriangleConfig {
-                direction_tolerance_rad: 20f64.to_radians(),
+                direction_tolerance_rad: 15f64.to_radians(),
                 ..d
             },
         ),
         (
-            "tri/view 1000",
+            "tri/view 4000",
             TriangleConfig {
-                max_triangles_per_view: 1000,
+                max_triangles_per_view: 4000,
                 ..d
             },
         ),
