@@ -8,3 +8,4 @@ mod cli;
 mod common;
 mod map_server;
 mod rosbag;
+mod triangles;
