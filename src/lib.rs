@@ -20,6 +20,7 @@
 // Units are written in brackets, `[m]`, `[rad]`, which rustdoc would otherwise read as links.
 #![allow(rustdoc::broken_intra_doc_links)]
 
+pub mod bnb;
 pub mod build_map;
 pub mod cif;
 pub mod error;
@@ -28,6 +29,7 @@ pub mod geometry;
 pub mod icp;
 pub mod io;
 pub mod keypoints;
+pub mod localizer;
 pub mod map;
 pub mod resample;
 pub mod scan;

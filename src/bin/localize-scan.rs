@@ -7,7 +7,9 @@ use anyhow::{bail, Context, Result};
 use cifloc::build_map::{build_map, BuildMapConfig};
 use cifloc::geometry::heading;
 use cifloc::io::{self, map_server, ScanRecord, ScanSourceKind};
+use cifloc::localizer::{Localization, LocalizerConfig, MapIndex, Method as LocalizeMethod};
 use cifloc::map::OccupancyGrid;
+use cifloc::verify::Status;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -35,6 +37,32 @@ enum Command {
     Info(InfoArgs),
     /// Convert the laser scans (and raw odometry) of a CARMEN log into a ROS 2 bag (MCAP, CDR).
     Convert(ConvertArgs),
+    /// Run the protocol of EVAL.md: on corrected logs (map from the first half, queries from the second)
+    /// or on a case (map, queries, reference CSV), and print the figures per building.
+    Eval(EvalArgs),
+}
+
+#[derive(Args, Debug)]
+struct EvalArgs {
+    /// Corrected CARMEN logs (map-frame poses): each is one building.
+    #[arg(long, value_name = "CORRECTED_LOG")]
+    log: Vec<PathBuf>,
+    /// A case directory holding map.yaml, queries.clf (or queries_ros2/) and gt.csv, as in
+    /// ../shared/data/cases.
+    #[arg(long, value_name = "DIR")]
+    case: Vec<PathBuf>,
+    /// Methods to compare, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "auto")]
+    methods: Vec<Method>,
+    /// Use every N-th query only.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    every: u64,
+    /// Worker threads; 1 for the published time figures (queries then do not compete for cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Write results.jsonl (one line per query and method) and summary.json here.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -129,6 +157,7 @@ fn main() -> ExitCode {
         Some(Command::BuildMap(args)) => run_build_map(&args),
         Some(Command::Info(args)) => run_info(&args),
         Some(Command::Convert(args)) => run_convert(&args),
+        Some(Command::Eval(args)) => run_eval(&args),
         None => run_localize(&cli.localize),
     };
     match outcome {
@@ -268,6 +297,234 @@ fn run_convert(args: &ConvertArgs) -> Result<()> {
         odometry.len()
     );
     println!("{}", mcap.display());
+    Ok(())
+}
+
+/// One building's evaluation input: a grid, the queries, and their references.
+struct EvalCase {
+    name: String,
+    grid: OccupancyGrid,
+    queries: Vec<ScanRecord>,
+    references: Vec<Option<cifloc::eval::Reference>>,
+}
+
+fn eval_case_from_log(log: &Path) -> Result<EvalCase> {
+    let records: Vec<ScanRecord> = io::carmen::open_laser_scans(log)?.collect::<Result<_, _>>()?;
+    let half = records.len() / 2;
+    let posed: Vec<_> = records[..half]
+        .iter()
+        .filter_map(|r| r.logged_pose.as_ref().map(|p| (p, &r.scan)))
+        .collect();
+    let grid = build_map(posed.iter().copied(), &BuildMapConfig::default())
+        .with_context(|| format!("building the map of {}", log.display()))?;
+    let field = grid.distance_field();
+    let mut queries = Vec::new();
+    let mut references = Vec::new();
+    for (k, r) in records[half..].iter().enumerate() {
+        let pose = r
+            .logged_pose
+            .with_context(|| format!("{}: scan {} has no pose", log.display(), r.index))?;
+        let (localizable, _) = cifloc::eval::localizable(&r.scan, &pose, &field);
+        let mut query = r.clone();
+        query.index = k;
+        query.logged_pose = None;
+        query.odom_pose = None;
+        queries.push(query);
+        references.push(Some(cifloc::eval::Reference {
+            index: k,
+            map_from_laser: pose,
+            localizable,
+        }));
+    }
+    let name = log
+        .file_name()
+        .map(|n| n.to_string_lossy().replace("-corrected.log.gz", ""))
+        .unwrap_or_default();
+    Ok(EvalCase {
+        name,
+        grid,
+        queries,
+        references,
+    })
+}
+
+fn eval_case_from_dir(dir: &Path) -> Result<EvalCase> {
+    let grid = map_server::read_map(&dir.join("map.yaml"))?.grid;
+    let queries_path = if dir.join("queries.clf").exists() {
+        dir.join("queries.clf")
+    } else {
+        dir.join("queries_ros2")
+    };
+    let queries: Vec<ScanRecord> = io::open_scans(&queries_path, None)?
+        .map(|r| {
+            r.map(|mut q| {
+                q.logged_pose = None;
+                q.odom_pose = None;
+                q
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let mut references = vec![None; queries.len()];
+    for r in cifloc::eval::read_reference_csv(&dir.join("gt.csv"))? {
+        if let Some(slot) = references.get_mut(r.index) {
+            *slot = Some(r);
+        }
+    }
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok(EvalCase {
+        name,
+        grid,
+        queries,
+        references,
+    })
+}
+
+fn run_eval(args: &EvalArgs) -> Result<()> {
+    use cifloc::eval::{classify, summarize, Scored, Summary};
+    use rayon::prelude::*;
+    if args.log.is_empty() && args.case.is_empty() {
+        bail!("give --log CORRECTED_LOG or --case DIR (several allowed)");
+    }
+    if let Some(threads) = args.threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.max(1))
+            .build_global()
+            .context("setting up the worker threads")?;
+    }
+    let mut cases = Vec::new();
+    for log in &args.log {
+        cases.push(eval_case_from_log(log)?);
+    }
+    for dir in &args.case {
+        cases.push(eval_case_from_dir(dir)?);
+    }
+    let mut results = Vec::new();
+    let mut table: Vec<(String, Method, Summary, f64, f64)> = Vec::new();
+    let mut totals: std::collections::BTreeMap<String, Vec<Scored>> = Default::default();
+    for case in &cases {
+        let started = Instant::now();
+        let index = MapIndex::build(&case.grid, &LocalizerConfig::default())?;
+        let index_s = started.elapsed().as_secs_f64();
+        let chosen: Vec<usize> = (0..case.queries.len())
+            .filter(|&k| (k as u64).is_multiple_of(args.every))
+            .filter(|&k| case.references[k].as_ref().is_some_and(|r| r.localizable))
+            .collect();
+        for &method in &args.methods {
+            let m = match method {
+                Method::Auto => LocalizeMethod::Auto,
+                Method::Cif => LocalizeMethod::Cif,
+                Method::Bnb => LocalizeMethod::Bnb,
+            };
+            let answers: Vec<Localization> = chosen
+                .par_iter()
+                .map(|&k| index.localize(&case.queries[k].scan, m))
+                .collect();
+            let mut scored = Vec::new();
+            let mut fast = 0usize;
+            for (&k, a) in chosen.iter().zip(&answers) {
+                let reference = case.references[k].as_ref().map(|r| r.map_from_laser);
+                let Some(reference) = reference else { continue };
+                let localized = (a.status == Status::Localized)
+                    .then_some(())
+                    .and(a.map_from_laser);
+                let (outcome, errors) = classify(localized.as_ref(), &reference);
+                if !a.stats.fallback_ran {
+                    fast += 1;
+                }
+                let s = Scored {
+                    outcome,
+                    errors,
+                    time_ms: a.stats.total_ms,
+                };
+                scored.push(s);
+                totals.entry(format!("{method:?}")).or_default().push(s);
+                let mut line = json_line(&case.queries[k], a);
+                line["building"] = case.name.clone().into();
+                line["requested_method"] = format!("{method:?}").to_lowercase().into();
+                line["outcome"] = serde_json::to_value(outcome)?;
+                line["gt"] = serde_json::json!([
+                    reference.translation.x,
+                    reference.translation.y,
+                    heading(&reference)
+                ]);
+                line["error_m"] = errors.map(|e| e.0).into();
+                line["error_deg"] = errors.map(|e| e.1.to_degrees()).into();
+                results.push(line);
+            }
+            let fast_share = 100.0 * fast as f64 / scored.len().max(1) as f64;
+            table.push((
+                case.name.clone(),
+                method,
+                summarize(&scored),
+                fast_share,
+                index_s,
+            ));
+        }
+    }
+    let fmt = |v: Option<f64>, scale: f64, digits: usize| {
+        v.map_or("-".into(), |v| format!("{:.*}", digits, v * scale))
+    };
+    println!(
+        "| building | method | n | correct % | wrong % | abstained % | precision | median err m / deg | p95 err m / deg | median ms | p95 ms | fast path % | index s |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut rows: Vec<(String, String, Summary, String, String)> = table
+        .iter()
+        .map(|(name, m, s, fast, idx)| {
+            (
+                name.clone(),
+                format!("{m:?}").to_lowercase(),
+                s.clone(),
+                format!("{fast:.0}"),
+                format!("{idx:.1}"),
+            )
+        })
+        .collect();
+    for (method, scored) in &totals {
+        rows.push((
+            "**total**".into(),
+            method.to_lowercase(),
+            summarize(scored),
+            "".into(),
+            "".into(),
+        ));
+    }
+    for (name, method, s, fast, idx) in &rows {
+        println!(
+            "| {name} | {method} | {} | {:.1} | {:.1} | {:.1} | {} | {} / {} | {} / {} | {} | {} | {fast} | {idx} |",
+            s.n,
+            s.correct_pct,
+            s.wrong_pct,
+            s.abstained_pct,
+            fmt(s.precision, 1.0, 3),
+            fmt(s.median_translation_m, 1.0, 3),
+            fmt(s.median_rotation_deg, 1.0, 2),
+            fmt(s.p95_translation_m, 1.0, 3),
+            fmt(s.p95_rotation_deg, 1.0, 2),
+            fmt(s.median_time_ms, 1.0, 1),
+            fmt(s.p95_time_ms, 1.0, 1),
+        );
+    }
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        let mut text = String::new();
+        for line in &results {
+            text.push_str(&line.to_string());
+            text.push('\n');
+        }
+        std::fs::write(out.join("results.jsonl"), text)?;
+        let summary: Vec<_> = rows
+            .iter()
+            .map(|(name, method, s, fast, _)| serde_json::json!({"building": name, "method": method, "summary": s, "fast_path_pct": fast}))
+            .collect();
+        std::fs::write(
+            out.join("summary.json"),
+            serde_json::to_string_pretty(&summary)?,
+        )?;
+    }
     Ok(())
 }
 
@@ -487,15 +744,115 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
             break;
         }
     }
-    let usable = queries.iter().filter(|q| q.scan.valid_count() >= 2).count();
     eprintln!(
-        "queries {}: {} scans selected, {usable} with valid beams",
+        "queries {}: {} scans selected",
         scans_path.display(),
         queries.len()
     );
-    bail!(
-        "method `{:?}` is not available yet: the localizer arrives with the one-scan localization issue; \
-         the inputs above were read and checked",
-        args.method
-    )
+    let started = Instant::now();
+    let index =
+        MapIndex::build(&map.grid, &LocalizerConfig::default()).context("indexing the map")?;
+    let s = index.stats();
+    eprintln!(
+        "map indexed in {:.0} ms (distance field {:.0}, keypoints and triangles {:.0}, ICP trees {:.0}, branch-and-bound grids {:.0}): {} map keypoints, {} triangles, {} occupied points",
+        started.elapsed().as_secs_f64() * 1e3,
+        s.verify_ms,
+        s.features_ms,
+        s.icp_ms,
+        s.bnb_ms,
+        s.map_keypoints,
+        s.map_triangles,
+        s.map_points
+    );
+    let method = match args.method {
+        Method::Auto => LocalizeMethod::Auto,
+        Method::Cif => LocalizeMethod::Cif,
+        Method::Bnb => LocalizeMethod::Bnb,
+    };
+    // Scans are independent: localize them in parallel, print in input order.
+    use rayon::prelude::*;
+    let answers: Vec<Localization> = queries
+        .par_iter()
+        .map(|q| index.localize(&q.scan, method))
+        .collect();
+    let mut out = std::io::stdout().lock();
+    use std::io::Write as _;
+    if args.format == Format::Text {
+        writeln!(
+            out,
+            "{:>6} {:>14} {:<10} {:>9} {:>9} {:>8} {:>6} {:>6} {:>7} {:>8}",
+            "index", "stamp", "status", "x", "y", "theta", "score", "margin", "method", "time_ms"
+        )?;
+    }
+    for (q, a) in queries.iter().zip(&answers) {
+        match args.format {
+            Format::Jsonl => writeln!(out, "{}", json_line(q, a))?,
+            Format::Text => {
+                let (x, y, t) = a
+                    .map_from_laser
+                    .map_or((f64::NAN, f64::NAN, f64::NAN), |p| {
+                        (p.translation.x, p.translation.y, heading(&p))
+                    });
+                writeln!(
+                    out,
+                    "{:>6} {:>14.3} {:<10} {:>9.3} {:>9.3} {:>8.4} {:>6.3} {:>6.3} {:>7} {:>8.1}",
+                    q.index,
+                    q.scan.stamp_s,
+                    a.status.as_str(),
+                    x,
+                    y,
+                    t,
+                    a.score,
+                    a.margin.unwrap_or(f64::NAN),
+                    a.method.map_or("-", |m| m.as_str()),
+                    a.stats.total_ms
+                )?;
+            }
+        }
+    }
+    let localized = answers
+        .iter()
+        .filter(|a| a.status == Status::Localized)
+        .count();
+    eprintln!(
+        "{} scans: {localized} localized, {} ambiguous, {} not found",
+        answers.len(),
+        answers
+            .iter()
+            .filter(|a| a.status == Status::Ambiguous)
+            .count(),
+        answers
+            .iter()
+            .filter(|a| a.status == Status::NotFound)
+            .count()
+    );
+    Ok(())
+}
+
+/// One line of the EVAL.md output contract, plus diagnostics.
+fn json_line(query: &ScanRecord, a: &Localization) -> serde_json::Value {
+    let pose = a.map_from_laser;
+    serde_json::json!({
+        "index": query.index,
+        "stamp": query.scan.stamp_s,
+        "status": a.status.as_str(),
+        "x": pose.map(|p| p.translation.x),
+        "y": pose.map(|p| p.translation.y),
+        "theta": pose.map(|p| heading(&p)),
+        "score": a.score,
+        "time_ms": a.stats.total_ms,
+        "method": a.method.map(|m| m.as_str()),
+        "margin": a.margin,
+        "runner_up": a.runner_up.map(|r| serde_json::json!({
+            "x": r.map_from_laser.translation.x,
+            "y": r.map_from_laser.translation.y,
+            "theta": heading(&r.map_from_laser),
+            "score": r.score,
+            "method": r.method.as_str(),
+        })),
+        "hit_fraction": a.hit_fraction,
+        "through_wall_fraction": a.through_wall_fraction,
+        "covariance": a.covariance.map(|c| [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]]),
+        "stats": a.stats,
+    })
 }

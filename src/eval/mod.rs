@@ -295,3 +295,69 @@ mod tests {
         assert!((refs[0].map_from_laser.translation.x - 13.0248).abs() < 1e-9);
     }
 }
+
+/// EVAL.md's localizable rule: at least 60 valid beams, and at least 60 % of the valid endpoints,
+/// placed at the reference pose, within 0.10 m of an occupied cell. Returns (localizable, overlap share).
+pub fn localizable(
+    scan: &crate::scan::Scan,
+    map_from_laser: &Pose2,
+    distances: &crate::map::DistanceField,
+) -> (bool, f64) {
+    let endpoints = scan.endpoints();
+    if endpoints.is_empty() {
+        return (false, 0.0);
+    }
+    let near = endpoints
+        .iter()
+        .filter(|(_, p)| {
+            distances
+                .at_point(&(map_from_laser * p))
+                .is_some_and(|d| d <= 0.10)
+        })
+        .count();
+    let overlap = near as f64 / endpoints.len() as f64;
+    (endpoints.len() >= 60 && overlap >= 0.6, overlap)
+}
+
+#[cfg(test)]
+mod localizable_tests {
+    use super::*;
+    use crate::map::{Cell, OccupancyGrid, FREE, OCCUPIED};
+    use crate::scan::Scan;
+
+    #[test]
+    fn overlap_decides_what_counts() {
+        // A wall along x = 2 m (one column of cells), free elsewhere.
+        let mut grid = OccupancyGrid::filled(100, 100, 0.05, pose2(0.0, -2.5, 0.0), FREE).unwrap();
+        for row in 0..100 {
+            grid.set(Cell { col: 40, row }, OCCUPIED);
+        }
+        let field = grid.distance_field();
+        // 100 beams fanned over +-20 degrees, each ending exactly on the wall seen from the origin.
+        let n = 100;
+        let inc = 40f64.to_radians() / (n - 1) as f64;
+        let ranges: Vec<f32> = (0..n)
+            .map(|i| (2.025 / (-20f64.to_radians() + i as f64 * inc).cos()) as f32)
+            .collect();
+        let scan = Scan {
+            stamp_s: 0.0,
+            angle_min_rad: -20f64.to_radians(),
+            angle_increment_rad: inc,
+            range_min_m: 0.1,
+            range_max_m: 30.0,
+            ranges_m: ranges.clone(),
+        };
+        let (ok, overlap) = localizable(&scan, &pose2(0.0, 0.0, 0.0), &field);
+        assert!(ok && overlap > 0.99, "{overlap}");
+        // Half a metre back, every endpoint floats 0.5 m before the wall.
+        let (ok, overlap) = localizable(&scan, &pose2(-0.5, 0.0, 0.0), &field);
+        assert!(!ok && overlap < 0.01);
+        // 40 of the beams invalid: overlap still full, but fewer than 60 valid beams.
+        let mut sparse = scan.clone();
+        for r in sparse.ranges_m.iter_mut().take(45) {
+            *r = f32::NAN;
+        }
+        let (ok, overlap) = localizable(&sparse, &pose2(0.0, 0.0, 0.0), &field);
+        assert!(!ok && overlap > 0.99);
+    }
+}

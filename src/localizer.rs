@@ -1,0 +1,428 @@
+//! The layered localizer: the map side built once ([`MapIndex::build`]), then, per scan,
+//! the CIF fast path (hypotheses from matched keypoint triangles and pairs -> weighted ICP ->
+//! verification) and, when it has no confident answer, the exhaustive branch-and-bound fallback whose
+//! candidates go through the same ICP and verification. One decision over all verified candidates.
+
+use crate::bnb::{BnbConfig, BnbMatcher};
+use crate::cif::{CifConfig, CifExtractor};
+use crate::error::ConfigError;
+use crate::geometry::Pose2;
+use crate::icp::{Feature, IcpConfig, IcpMap};
+use crate::keypoints::{KeypointConfig, KeypointDetector};
+use crate::map::OccupancyGrid;
+use crate::resample::{ResampleConfig, Resampler};
+use crate::scan::Scan;
+use crate::triangles::{MapFeatures, TriangleConfig};
+use crate::verify::{PoseScore, Status, Verifier, VerifyConfig};
+use nalgebra::{Matrix3, Point2};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// When the fast path's answer is trusted without the fallback, and how much work each path does.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LayeringConfig {
+    /// Hypotheses of the fast path refined by ICP and verified, best first.
+    pub max_cif_hypotheses: usize,
+    /// Candidates of branch and bound refined and verified.
+    pub max_bnb_candidates: usize,
+    /// In `auto`, the fast path answers alone only when its best verified score reaches this ...
+    pub accept_score: f64,
+    /// ... and beats the best distinct runner-up by this much.
+    pub accept_margin: f64,
+    /// Scans with fewer valid beams are `not_found` at once.
+    pub min_valid_beams: usize,
+}
+
+impl Default for LayeringConfig {
+    fn default() -> Self {
+        Self {
+            max_cif_hypotheses: 12,
+            max_bnb_candidates: 8,
+            accept_score: 0.8,
+            accept_margin: 0.25,
+            min_valid_beams: 20,
+        }
+    }
+}
+
+/// Every stage's settings, readable from TOML/JSON with serde; each field documents its default.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LocalizerConfig {
+    /// Stage 1: resampling.
+    pub resample: ResampleConfig,
+    /// Stage 2: keypoints.
+    pub keypoints: KeypointConfig,
+    /// Stage 3: CIF descriptors.
+    pub cif: CifConfig,
+    /// Stage 4: map keypoints, triangle and pair matching.
+    pub triangles: TriangleConfig,
+    /// Stage 5: weighted ICP.
+    pub icp: IcpConfig,
+    /// Verification and the decision.
+    pub verify: VerifyConfig,
+    /// The branch-and-bound fallback.
+    pub bnb: BnbConfig,
+    /// How the two paths are layered.
+    pub layering: LayeringConfig,
+}
+
+/// Which path(s) to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The fast path, then the fallback when the fast path is not confident.
+    Auto,
+    /// The CIF fast path alone.
+    Cif,
+    /// Branch and bound alone.
+    Bnb,
+}
+
+/// Which path produced a candidate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PathName {
+    /// The CIF fast path.
+    Cif,
+    /// The branch-and-bound fallback.
+    Bnb,
+}
+
+impl PathName {
+    /// The EVAL.md diagnostic spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PathName::Cif => "cif",
+            PathName::Bnb => "bnb",
+        }
+    }
+}
+
+/// How long map indexing took and what it holds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct IndexStats {
+    /// Distance field and verification [ms].
+    pub verify_ms: f64,
+    /// Map keypoints from virtual scans, triangle and pair indices [ms].
+    pub features_ms: f64,
+    /// k-d trees and normals for ICP [ms].
+    pub icp_ms: f64,
+    /// Max-pooled grids of branch and bound [ms].
+    pub bnb_ms: f64,
+    /// Map keypoints after merging.
+    pub map_keypoints: usize,
+    /// Triangles indexed.
+    pub map_triangles: usize,
+    /// Occupied points indexed for ICP.
+    pub map_points: usize,
+}
+
+/// The map side, built once per map and never mutated (Cartographer builds its matcher's grids once).
+pub struct MapIndex {
+    resampler: Resampler,
+    detector: KeypointDetector,
+    extractor: CifExtractor,
+    features: MapFeatures,
+    icp: IcpMap,
+    verifier: Verifier,
+    bnb: BnbMatcher,
+    layering: LayeringConfig,
+    stats: IndexStats,
+}
+
+impl std::fmt::Debug for MapIndex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MapIndex")
+            .field("stats", &self.stats)
+            .finish()
+    }
+}
+
+/// The runner-up: the best verified candidate distinct from the answer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunnerUp {
+    /// Its pose.
+    pub map_from_laser: Pose2,
+    /// Its verification score.
+    pub score: f64,
+    /// The path that proposed it.
+    pub method: PathName,
+}
+
+/// Counts and timings of one localization.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct LocalizeStats {
+    /// Valid beams of the scan.
+    pub valid_beams: usize,
+    /// Scan keypoints with descriptors.
+    pub keypoints: usize,
+    /// Fast-path hypotheses proposed.
+    pub cif_hypotheses: usize,
+    /// Branch-and-bound candidates returned.
+    pub bnb_candidates: usize,
+    /// Candidates refined by ICP and verified.
+    pub verified: usize,
+    /// Whether the fallback ran.
+    pub fallback_ran: bool,
+    /// Resampling, keypoints and descriptors [ms].
+    pub features_ms: f64,
+    /// Hypothesis generation [ms].
+    pub hypotheses_ms: f64,
+    /// ICP and verification of all candidates [ms].
+    pub refine_ms: f64,
+    /// Branch and bound [ms].
+    pub bnb_ms: f64,
+    /// Everything [ms].
+    pub total_ms: f64,
+}
+
+/// The answer for one scan, describing itself (small_gicp's RegistrationResult).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Localization {
+    /// localized, ambiguous or not_found.
+    pub status: Status,
+    /// The best pose (`None` when not_found).
+    pub map_from_laser: Option<Pose2>,
+    /// Its verification score in [0, 1] (0 without a pose).
+    pub score: f64,
+    /// The path that produced the best pose.
+    pub method: Option<PathName>,
+    /// The best distinct alternative.
+    pub runner_up: Option<RunnerUp>,
+    /// Best score minus runner-up score (the best's score when there is no runner-up).
+    pub margin: Option<f64>,
+    /// Share of endpoints near walls at the best pose.
+    pub hit_fraction: Option<f64>,
+    /// Share of beams through walls at the best pose.
+    pub through_wall_fraction: Option<f64>,
+    /// ICP covariance of (x, y, theta) at the best pose.
+    pub covariance: Option<Matrix3<f64>>,
+    /// Counts and timings.
+    pub stats: LocalizeStats,
+}
+
+#[derive(Debug, Clone)]
+struct Candidate {
+    map_from_laser: Pose2,
+    score: PoseScore,
+    method: PathName,
+    covariance: Option<Matrix3<f64>>,
+}
+
+impl MapIndex {
+    /// Builds everything a query needs from the map, once.
+    pub fn build(grid: &OccupancyGrid, config: &LocalizerConfig) -> Result<Self, ConfigError> {
+        let resampler = Resampler::new(config.resample)?;
+        let detector = KeypointDetector::new(config.keypoints)?;
+        let extractor = CifExtractor::new(config.cif)?;
+        let t = Instant::now();
+        let verifier = Verifier::new(grid, config.verify.clone())?;
+        let verify_ms = ms(t);
+        let t = Instant::now();
+        let features =
+            MapFeatures::build(grid, &resampler, &detector, &extractor, &config.triangles)?;
+        let features_ms = ms(t);
+        let t = Instant::now();
+        let map_features: Vec<Feature> = features
+            .keypoints()
+            .iter()
+            .map(|k| Feature {
+                position: k.position_m,
+                descriptor: k.histograms.to_vec(),
+            })
+            .collect();
+        let points = grid.occupied_points();
+        let map_points = points.len();
+        let icp = IcpMap::new(points, map_features, config.icp.clone())?;
+        let icp_ms = ms(t);
+        let t = Instant::now();
+        let bnb = BnbMatcher::new(grid, &config.bnb)?;
+        let bnb_ms = ms(t);
+        let stats = IndexStats {
+            verify_ms,
+            features_ms,
+            icp_ms,
+            bnb_ms,
+            map_keypoints: features.keypoints().len(),
+            map_triangles: features.stats().triangles,
+            map_points,
+        };
+        Ok(Self {
+            resampler,
+            detector,
+            extractor,
+            features,
+            icp,
+            verifier,
+            bnb,
+            layering: config.layering.clone(),
+            stats,
+        })
+    }
+
+    /// What the index holds and how long it took.
+    pub fn stats(&self) -> &IndexStats {
+        &self.stats
+    }
+
+    /// Localizes one scan with no initial guess.
+    pub fn localize(&self, scan: &Scan, method: Method) -> Localization {
+        let started = Instant::now();
+        let mut stats = LocalizeStats {
+            valid_beams: scan.valid_count(),
+            ..LocalizeStats::default()
+        };
+        if stats.valid_beams < self.layering.min_valid_beams {
+            stats.total_ms = ms(started);
+            return self.answer(&[], stats);
+        }
+        let t = Instant::now();
+        let polylines = self.resampler.resample(scan);
+        // ICP aligns the uniformly resampled points: even density, no clutter shorter than a polyline.
+        let mut points: Vec<Point2<f64>> = polylines
+            .iter()
+            .flat_map(|p| p.points_m.iter().copied())
+            .collect();
+        if points.len() < 10 {
+            points = scan.endpoints().into_iter().map(|(_, p)| p).collect();
+        }
+        let mut candidates = Vec::new();
+        let mut scan_features = Vec::new();
+        if method != Method::Bnb {
+            let keypoints = self.detector.detect(&polylines);
+            let descriptors = self.extractor.describe(&polylines, &keypoints);
+            stats.keypoints = descriptors.len();
+            scan_features = descriptors
+                .iter()
+                .map(|d| Feature {
+                    position: d.keypoint.position_m,
+                    descriptor: d.histograms.to_vec(),
+                })
+                .collect();
+            stats.features_ms = ms(t);
+            let t = Instant::now();
+            let hypotheses = self.features.hypotheses(&descriptors);
+            stats.cif_hypotheses = hypotheses.len();
+            stats.hypotheses_ms = ms(t);
+            let t = Instant::now();
+            let poses: Vec<Pose2> = hypotheses
+                .iter()
+                .take(self.layering.max_cif_hypotheses)
+                .map(|h| h.map_from_laser)
+                .collect();
+            self.refine_and_verify(
+                scan,
+                &points,
+                &scan_features,
+                &poses,
+                PathName::Cif,
+                &mut candidates,
+            );
+            stats.refine_ms += ms(t);
+            if method == Method::Cif || self.confident(&candidates) {
+                stats.verified = candidates.len();
+                stats.total_ms = ms(started);
+                return self.answer(&candidates, stats);
+            }
+        } else {
+            stats.features_ms = ms(t);
+        }
+        stats.fallback_ran = true;
+        let t = Instant::now();
+        let result = self.bnb.search(scan, None);
+        stats.bnb_ms = ms(t);
+        stats.bnb_candidates = result.candidates.len();
+        let t = Instant::now();
+        let poses: Vec<Pose2> = result
+            .candidates
+            .iter()
+            .take(self.layering.max_bnb_candidates)
+            .map(|c| c.map_from_laser)
+            .collect();
+        self.refine_and_verify(
+            scan,
+            &points,
+            &scan_features,
+            &poses,
+            PathName::Bnb,
+            &mut candidates,
+        );
+        stats.refine_ms += ms(t);
+        stats.verified = candidates.len();
+        stats.total_ms = ms(started);
+        self.answer(&candidates, stats)
+    }
+
+    fn refine_and_verify(
+        &self,
+        scan: &Scan,
+        points: &[Point2<f64>],
+        scan_features: &[Feature],
+        poses: &[Pose2],
+        method: PathName,
+        out: &mut Vec<Candidate>,
+    ) {
+        for pose in poses {
+            let Some(refined) = self.icp.refine(points, scan_features, pose) else {
+                continue;
+            };
+            let score = self.verifier.score(scan, &refined.map_from_laser);
+            out.push(Candidate {
+                map_from_laser: refined.map_from_laser,
+                score,
+                method,
+                covariance: refined.covariance,
+            });
+        }
+    }
+
+    /// Whether the fast path's best verified candidate is good enough to skip the fallback.
+    fn confident(&self, candidates: &[Candidate]) -> bool {
+        let scored: Vec<(Pose2, PoseScore)> = candidates
+            .iter()
+            .map(|c| (c.map_from_laser, c.score))
+            .collect();
+        let decision = self.verifier.decide(&scored);
+        let Some(best) = decision.best else {
+            return false;
+        };
+        let best_score = scored[best].1.score;
+        let runner = decision.runner_up.map_or(0.0, |i| scored[i].1.score);
+        decision.status == Status::Localized
+            && best_score >= self.layering.accept_score
+            && best_score - runner >= self.layering.accept_margin
+    }
+
+    fn answer(&self, candidates: &[Candidate], stats: LocalizeStats) -> Localization {
+        let scored: Vec<(Pose2, PoseScore)> = candidates
+            .iter()
+            .map(|c| (c.map_from_laser, c.score))
+            .collect();
+        let decision = self.verifier.decide(&scored);
+        let best = decision.best.map(|i| &candidates[i]);
+        let runner_up = decision.runner_up.map(|i| RunnerUp {
+            map_from_laser: candidates[i].map_from_laser,
+            score: candidates[i].score.score,
+            method: candidates[i].method,
+        });
+        let with_pose = decision.status != Status::NotFound;
+        Localization {
+            status: decision.status,
+            map_from_laser: best.filter(|_| with_pose).map(|c| c.map_from_laser),
+            score: best.map_or(0.0, |c| c.score.score),
+            method: best.map(|c| c.method),
+            margin: best.map(|c| c.score.score - runner_up.map_or(0.0, |r| r.score)),
+            runner_up,
+            hit_fraction: best.map(|c| c.score.hit_fraction),
+            through_wall_fraction: best.map(|c| c.score.through_wall_fraction),
+            covariance: best.and_then(|c| c.covariance),
+            stats,
+        }
+    }
+}
+
+fn ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3
+}
