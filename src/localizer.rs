@@ -187,6 +187,8 @@ pub struct Localization {
     pub map_from_laser: Option<Pose2>,
     /// Its verification score in [0, 1] (0 without a pose).
     pub score: f64,
+    /// The best verified candidate even when it is not good enough to answer (diagnostics).
+    pub best_candidate: Option<Pose2>,
     /// The path that produced the best pose.
     pub method: Option<PathName>,
     /// The best distinct alternative.
@@ -412,6 +414,7 @@ impl MapIndex {
             status: decision.status,
             map_from_laser: best.filter(|_| with_pose).map(|c| c.map_from_laser),
             score: best.map_or(0.0, |c| c.score.score),
+            best_candidate: best.map(|c| c.map_from_laser),
             method: best.map(|c| c.method),
             margin: best.map(|c| c.score.score - runner_up.map_or(0.0, |r| r.score)),
             runner_up,

@@ -63,6 +63,9 @@ struct EvalArgs {
     /// Write results.jsonl (one line per query and method) and summary.json here.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    /// Localizer settings (TOML), as for the main command.
+    #[arg(long, value_name = "FILE.toml")]
+    config: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -107,6 +110,10 @@ struct LocalizeArgs {
     /// Which localizer: the layered default, the CIF fast path alone, or branch and bound alone.
     #[arg(long, value_enum, default_value_t = Method::Auto)]
     method: Method,
+    /// Localizer settings (TOML, sections per stage as in `LocalizerConfig`; unset keys keep their
+    /// defaults).
+    #[arg(long, value_name = "FILE.toml")]
+    config: Option<PathBuf>,
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
@@ -394,6 +401,7 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
             .build_global()
             .context("setting up the worker threads")?;
     }
+    let config = load_config(args.config.as_deref())?;
     let mut cases = Vec::new();
     for log in &args.log {
         cases.push(eval_case_from_log(log)?);
@@ -406,7 +414,7 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
     let mut totals: std::collections::BTreeMap<String, Vec<Scored>> = Default::default();
     for case in &cases {
         let started = Instant::now();
-        let index = MapIndex::build(&case.grid, &LocalizerConfig::default())?;
+        let index = MapIndex::build(&case.grid, &config)?;
         let index_s = started.elapsed().as_secs_f64();
         let chosen: Vec<usize> = (0..case.queries.len())
             .filter(|&k| (k as u64).is_multiple_of(args.every))
@@ -711,6 +719,18 @@ fn print_scan_summary(path: &Path, topic: Option<&str>) -> Result<()> {
     Ok(())
 }
 
+/// The localizer settings: defaults, overridden by a TOML file when given.
+fn load_config(path: Option<&Path>) -> Result<LocalizerConfig> {
+    let Some(path) = path else {
+        return Ok(LocalizerConfig::default());
+    };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let config: LocalizerConfig = toml::from_str(&text)
+        .with_context(|| format!("{}: not a valid localizer configuration", path.display()))?;
+    Ok(config)
+}
+
 fn run_localize(args: &LocalizeArgs) -> Result<()> {
     let (Some(map_path), Some(scans_path)) = (&args.map, &args.scans) else {
         bail!("give --map MAP.yaml and --scans QUERIES, or a subcommand (build-map, info); see --help");
@@ -850,6 +870,7 @@ fn json_line(query: &ScanRecord, a: &Localization) -> serde_json::Value {
             "score": r.score,
             "method": r.method.as_str(),
         })),
+        "best_candidate": a.best_candidate.map(|p| [p.translation.x, p.translation.y, heading(&p)]),
         "hit_fraction": a.hit_fraction,
         "through_wall_fraction": a.through_wall_fraction,
         "covariance": a.covariance.map(|c| [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]]),
