@@ -18,6 +18,7 @@
 //! stages pass; [`build_map`] ray-casts a corrected log into a grid.
 #![warn(missing_docs)]
 
+pub mod bnb;
 pub mod build_map;
 pub mod error;
 pub mod geometry;
