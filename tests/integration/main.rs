@@ -1,6 +1,7 @@
 //! Integration tests, one binary: the readers on the real data of ../shared/data, map building, the
 //! pipeline stages on real scans, and the command line.
 
+mod bnb;
 mod build_map;
 mod carmen;
 mod cif;

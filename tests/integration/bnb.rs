@@ -327,102 +327,26 @@ fn scans_without_enough_points_return_nothing() {
 // The intel case
 // ---------------------------------------------------------------------------------------------
 
-// TODO: replace these readers with `cifloc::io::map_server` and `cifloc::io::carmen` once they land.
-// Minimal map_server (trinary P5 PGM + YAML origin/resolution) and CARMEN FLASER readers, just for
-// this test; they assume well-formed input.
 fn read_intel_map(dir: &Path) -> OccupancyGrid {
-    let yaml = std::fs::read_to_string(dir.join("map.yaml")).unwrap();
-    let field = |key: &str| {
-        yaml.lines()
-            .find_map(|l| l.strip_prefix(key))
-            .unwrap_or_else(|| panic!("no {key}"))
-            .trim()
-            .to_string()
-    };
-    let resolution: f64 = field("resolution:").parse().unwrap();
-    let origin: Vec<f64> = field("origin:")
-        .trim_matches(|c| c == '[' || c == ']')
-        .split(',')
-        .map(|v| v.trim().parse().unwrap())
-        .collect();
-    let bytes = std::fs::read(dir.join("map.pgm")).unwrap();
-    // Header: P5, comments, width height, maxval, each token followed by whitespace.
-    let mut tokens = Vec::new();
-    let mut i = 0;
-    while tokens.len() < 4 {
-        if bytes[i] == b'#' {
-            while bytes[i] != b'\n' {
-                i += 1;
-            }
-        } else if bytes[i].is_ascii_whitespace() {
-            i += 1;
-        } else {
-            let start = i;
-            while !bytes[i].is_ascii_whitespace() {
-                i += 1;
-            }
-            tokens.push(String::from_utf8(bytes[start..i].to_vec()).unwrap());
-        }
-    }
-    assert_eq!(tokens[0], "P5");
-    let (w, h): (usize, usize) = (tokens[1].parse().unwrap(), tokens[2].parse().unwrap());
-    let pixels = &bytes[i + 1..i + 1 + w * h];
-    let mut cells = vec![UNKNOWN; w * h];
-    for row in 0..h {
-        for col in 0..w {
-            // Image row 0 is the top of the map; map_server trinary thresholds (negate 0).
-            let p = (255.0 - pixels[(h - 1 - row) * w + col] as f64) / 255.0;
-            cells[row * w + col] = if p > 0.65 {
-                OCCUPIED
-            } else if p < 0.196 {
-                FREE
-            } else {
-                UNKNOWN
-            };
-        }
-    }
-    OccupancyGrid::new(
-        w,
-        h,
-        resolution,
-        pose2(origin[0], origin[1], origin[2]),
-        cells,
-    )
-    .unwrap()
+    cifloc::io::map_server::read_map(&dir.join("map.yaml"))
+        .unwrap()
+        .grid
 }
 
 fn read_flaser_scans(path: &Path) -> Vec<Scan> {
-    std::fs::read_to_string(path)
+    cifloc::io::carmen::open_laser_scans(path)
         .unwrap()
-        .lines()
-        .filter(|l| l.starts_with("FLASER "))
-        .map(|l| {
-            let f: Vec<&str> = l.split_whitespace().collect();
-            let n: usize = f[1].parse().unwrap();
-            Scan {
-                stamp_s: 0.0,
-                angle_min_rad: -PI / 2.0,
-                angle_increment_rad: PI / (n as f64 - 1.0),
-                range_min_m: 0.01,
-                // Ranges of 81 m and more are no-returns.
-                range_max_m: 80.0,
-                ranges_m: f[2..2 + n].iter().map(|v| v.parse().unwrap()).collect(),
-            }
-        })
+        .map(|r| r.unwrap().scan)
         .collect()
 }
 
 /// (query index, reference laser pose) of the localizable queries.
 fn read_localizable(path: &Path) -> Vec<(usize, Pose2)> {
-    std::fs::read_to_string(path)
+    cifloc::eval::read_reference_csv(path)
         .unwrap()
-        .lines()
-        .skip(1)
-        .filter_map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            let v = |i: usize| f[i].parse::<f64>().unwrap();
-            (f[5] == "1").then(|| (f[0].parse().unwrap(), pose2(v(2), v(3), v(4))))
-        })
+        .into_iter()
+        .filter(|r| r.localizable)
+        .map(|r| (r.index, r.map_from_laser))
         .collect()
 }
 
@@ -433,12 +357,9 @@ struct IntelRun {
     lookups: u64,
 }
 
-fn run_intel(every: usize, tune: bool) -> Option<IntelRun> {
-    let dir = Path::new("/work/shared/data/cases/intel");
-    if !dir.exists() {
-        eprintln!("skipping: {} not found", dir.display());
-        return None;
-    }
+fn run_intel(every: usize, tune: bool) -> IntelRun {
+    let dir = crate::common::shared_data().join("cases/intel");
+    let dir = dir.as_path();
     let grid = read_intel_map(dir);
     let mut config = BnbConfig::default();
     if tune {
@@ -525,7 +446,7 @@ fn run_intel(every: usize, tune: bool) -> Option<IntelRun> {
         at(0.95),
         at(1.0)
     );
-    Some(run)
+    run
 }
 
 #[test]
@@ -533,22 +454,18 @@ fn intel_every_tenth_localizable_query() {
     // Measured with the defaults: 29/30 within 0.3 m / 3 deg (every 3rd localizable query: 89/98),
     // 15 s for the 30 queries on one thread in the dev profile. The miss (query 381) is a 50-point
     // short-range scan whose truth is not among the 8 candidates.
-    let Some(run) = run_intel(10, false) else {
-        return;
-    };
+    let run = run_intel(10, false);
     assert!(run.total >= 25);
     let rate = run.correct as f64 / run.total as f64;
     assert!(rate >= 0.8, "{}/{}", run.correct, run.total);
 }
 
-/// All localizable queries, for timing: `cargo test --release --test bnb -- --ignored --nocapture`
+/// All localizable queries, for timing: `cargo test --release --test integration -- bnb:: --ignored --nocapture`
 /// (with `RAYON_NUM_THREADS=1` for one core; `BNB_*` variables override the configuration).
 #[test]
 #[ignore]
 fn intel_all_localizable_queries() {
     let every = std::env::var("BNB_EVERY").map_or(1, |v| v.parse().unwrap());
-    let Some(run) = run_intel(every, true) else {
-        return;
-    };
+    let run = run_intel(every, true);
     assert!(run.correct as f64 >= 0.7 * run.total as f64);
 }
