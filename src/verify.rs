@@ -47,7 +47,10 @@ impl Default for VerifyConfig {
             through_wall_penalty: 2.0,
             max_check_range_m: 30.0,
             min_clearance_m: 0.1,
-            min_score: 0.6,
+            // Measured on every 3rd localizable query of ../shared/data/cases/intel: 0.6 left 9 % of
+            // right answers below the bar; 0.45 lost none to a wrong answer (their runner-ups are
+            // within the margin, so they come out ambiguous).
+            min_score: 0.45,
             min_margin: 0.1,
             distinct_distance_m: 0.5,
             distinct_angle_rad: 10f64.to_radians(),
@@ -88,7 +91,7 @@ pub struct PoseScore {
     pub hit_fraction: f64,
     /// Share of checked beams that pass through an occupied cell before their endpoint.
     pub through_wall_fraction: f64,
-    /// Whether the laser stands in free space, clear of walls, inside the map.
+    /// Whether the laser stands inside the map, not in a wall and at least `min_clearance_m` from one.
     pub laser_in_free_space: bool,
     /// `hit_fraction - penalty * through_wall_fraction`, or 0 when the laser is not in free space.
     pub score: f64,
@@ -191,27 +194,14 @@ impl Verifier {
         }
     }
 
-    /// Whether a point is in mapped free space: a free cell, or an unknown one with a free cell at most
-    /// two cells away (a doorway whose evidence cancelled out), never an occupied one.
+    /// Whether the laser may stand at a point: inside the grid and not in an occupied cell. Unknown
+    /// cells are allowed: a map built by someone else often leaves the places a robot stood unknown
+    /// (27 of the 292 reference poses of the Intel case are in unknown cells, some over 1 m from a
+    /// free one); a pose outside the building is caught by its beams crossing the outer walls.
     pub fn in_free_space(&self, p_map: &Point2<f64>) -> bool {
-        let Some(cell) = self.grid.world_to_cell(p_map) else {
-            return false;
-        };
-        match self.grid.state(cell) {
-            CellState::Free => true,
-            CellState::Occupied => false,
-            CellState::Unknown => (-2i64..=2).any(|dr| {
-                (-2i64..=2).any(|dc| {
-                    let (col, row) = (cell.col as i64 + dc, cell.row as i64 + dr);
-                    col >= 0
-                        && row >= 0
-                        && self.grid.state(crate::map::Cell {
-                            col: col as usize,
-                            row: row as usize,
-                        }) == CellState::Free
-                })
-            }),
-        }
+        self.grid
+            .world_to_cell(p_map)
+            .is_some_and(|cell| self.grid.state(cell) != CellState::Occupied)
     }
 
     /// Whether two poses are distinct hypotheses (not the same answer twice).
@@ -366,12 +356,17 @@ mod tests {
         let bad = verifier.score(&scan, &flip);
         assert!(bad.through_wall_fraction > 0.0, "{bad:?}");
         assert!(bad.score < good.score - 0.1, "{bad:?} vs {good:?}");
-        // Outside the room or inside a wall is never a pose.
+        // Outside the grid or inside a wall is never a pose.
         assert!(
             !verifier
-                .score(&scan, &pose2(-0.5, 2.0, 0.0))
+                .score(&scan, &pose2(-1.5, 2.0, 0.0))
                 .laser_in_free_space
         );
+        // Outside the room but inside the grid (unknown) is allowed, but the beams cross the walls.
+        let outside = verifier.score(&scan, &pose2(-0.5, 2.0, 0.3));
+        assert!(outside.laser_in_free_space);
+        assert!(outside.through_wall_fraction > 0.3, "{outside:?}");
+        assert!(outside.score < 0.1, "{outside:?}");
         assert!(
             !verifier
                 .score(&scan, &pose2(0.0, 2.0, 0.0))
