@@ -47,11 +47,11 @@ impl Default for VerifyConfig {
             through_wall_penalty: 2.0,
             max_check_range_m: 30.0,
             min_clearance_m: 0.1,
-            // Measured on every 3rd localizable query of ../shared/data/cases/intel: 0.6 left 9 % of
-            // right answers below the bar; 0.45 lost none to a wrong answer (their runner-ups are
-            // within the margin, so they come out ambiguous).
+            // Measured on every 5th localizable query of the five corrected logs and the two cases:
+            // 0.6 left 9 % of right answers below the bar on Intel; at 0.45 a margin of 0.08 keeps
+            // wrong answers at 1.1 % (0.06: 2.5 %, 0.10: 0.9 % with 2.5 points fewer right ones).
             min_score: 0.45,
-            min_margin: 0.1,
+            min_margin: 0.08,
             distinct_distance_m: 0.5,
             distinct_angle_rad: 10f64.to_radians(),
         }
