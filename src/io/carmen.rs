@@ -644,8 +644,10 @@ fn parse_flaser(
     let logged_pose = pose_at(&f, n + 1, R, ["x", "y", "theta"])?;
     let odom_pose = pose_at(&f, n + 4, R, ["odom_x", "odom_y", "odom_theta"])?;
     let stamp_s = finite(&f, n + 7, R, "ipc_timestamp")?;
+    // Angles are rounded to float32, the precision of a ROS LaserScan: the same scan read from a
+    // bag converted from this log then has bit-identical beam angles, so it gets the same answer.
     let angle_increment_rad = if n >= 2 {
-        std::f64::consts::PI / (n - 1) as f64
+        (std::f64::consts::PI / (n - 1) as f64) as f32 as f64
     } else {
         0.0
     };
@@ -653,7 +655,7 @@ fn parse_flaser(
     Ok(LaserLine {
         scan: Scan {
             stamp_s,
-            angle_min_rad: -std::f64::consts::FRAC_PI_2,
+            angle_min_rad: -std::f64::consts::FRAC_PI_2 as f32 as f64,
             angle_increment_rad,
             range_min_m: options.range_min_m,
             range_max_m,
@@ -814,7 +816,11 @@ mod tests {
         let l = parse_flaser(line, &opts(), &mut NoReturnState::default()).unwrap();
         assert_eq!(l.scan.len(), 3);
         assert_eq!(l.scan.stamp_s, 12.25);
-        assert!((l.scan.angle_increment_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        assert!((l.scan.angle_increment_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-7);
+        assert_eq!(
+            l.scan.angle_increment_rad,
+            std::f64::consts::FRAC_PI_2 as f32 as f64
+        );
         assert_eq!(l.scan.valid_count(), 1);
         assert_eq!(l.logged_pose.translation.x, 1.0);
         assert_eq!(l.odom_pose.translation.y, 4.0);

@@ -110,8 +110,9 @@ fn check_log(spec: &Spec) {
         assert!(close(o.translation.x, &w[5 + n]));
         assert!(close(o.rotation.angle(), &w[7 + n]));
         assert!(close(first.scan.stamp_s, &w[8 + n]));
-        assert!((first.scan.angle_min_rad + std::f64::consts::FRAC_PI_2).abs() < 1e-12);
-        assert!((first.scan.angle_max_rad() - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+        // float32 precision, as a ROS LaserScan carries them.
+        assert!((first.scan.angle_min_rad + std::f64::consts::FRAC_PI_2).abs() < 1e-7);
+        assert!((first.scan.angle_max_rad() - std::f64::consts::FRAC_PI_2).abs() < 1e-5);
     } else {
         let w = first_line_words(&path, "ROBOTLASER1");
         let n: usize = w[8].parse().unwrap();

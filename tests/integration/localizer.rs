@@ -1,0 +1,156 @@
+//! The layered localizer end to end: a symmetric corridor must not be answered, and real queries
+//! of the Intel case must stay right.
+
+use crate::common::shared_data;
+use cifloc::eval::{classify, read_reference_csv, Outcome};
+use cifloc::geometry::pose2;
+use cifloc::io::{carmen, map_server};
+use cifloc::localizer::{LocalizerConfig, MapIndex, Method};
+use cifloc::map::{Cell, OccupancyGrid, FREE, OCCUPIED, UNKNOWN};
+use cifloc::verify::Status;
+use cifloc::Scan;
+
+/// A 40 m x 2 m corridor with featureless walls: every position along it explains a scan equally.
+fn corridor() -> OccupancyGrid {
+    let res = 0.05;
+    let (w, h) = (840, 60);
+    let mut grid = OccupancyGrid::filled(w, h, res, pose2(-1.0, -0.5, 0.0), UNKNOWN).unwrap();
+    for row in 0..h {
+        for col in 0..w {
+            let p = grid.cell_center(Cell { col, row });
+            let cell = Cell { col, row };
+            if p.x < 0.0 || p.x > 40.0 {
+                continue;
+            }
+            if p.y.abs() < 0.03 || (p.y - 2.0).abs() < 0.03 {
+                grid.set(cell, OCCUPIED);
+            } else if p.y > 0.0 && p.y < 2.0 {
+                grid.set(cell, FREE);
+            }
+        }
+    }
+    grid
+}
+
+/// 180 beams over 180 degrees looking along the corridor from (x, 1), heading 0: ranges to the walls,
+/// no return where a beam runs out past 30 m.
+fn corridor_scan(x: f64) -> Scan {
+    let n = 180;
+    let inc = std::f64::consts::PI / (n - 1) as f64;
+    let ranges = (0..n)
+        .map(|i| {
+            let a = -std::f64::consts::FRAC_PI_2 + i as f64 * inc;
+            let t = if a.sin().abs() < 1e-9 {
+                f64::INFINITY
+            } else {
+                1.0 / a.sin().abs()
+            };
+            let end_x = x + t * a.cos();
+            if t > 30.0 || !(0.0..=40.0).contains(&end_x) {
+                f32::INFINITY
+            } else {
+                t as f32
+            }
+        })
+        .collect();
+    Scan {
+        stamp_s: 0.0,
+        angle_min_rad: -std::f64::consts::FRAC_PI_2,
+        angle_increment_rad: inc,
+        range_min_m: 0.1,
+        range_max_m: 30.0,
+        ranges_m: ranges,
+    }
+}
+
+#[test]
+fn a_featureless_corridor_is_ambiguous_not_localized() {
+    let index = MapIndex::build(&corridor(), &LocalizerConfig::default()).unwrap();
+    let scan = corridor_scan(20.0);
+    for method in [Method::Auto, Method::Bnb] {
+        let answer = index.localize(&scan, method);
+        assert_ne!(answer.status, Status::Localized, "{method:?}: {answer:?}");
+        // It is not "nothing fits": the scan fits, just in many places.
+        assert_eq!(answer.status, Status::Ambiguous, "{method:?}: {answer:?}");
+        assert!(answer.score > 0.8, "{answer:?}");
+    }
+    // A scan of NaNs has no answer at all.
+    let blind = Scan {
+        ranges_m: vec![f32::NAN; 180],
+        ..scan
+    };
+    let answer = index.localize(&blind, Method::Auto);
+    assert_eq!(answer.status, Status::NotFound);
+    assert!(answer.map_from_laser.is_none());
+}
+
+/// Every 10th localizable query of the Intel case (a foreign map in a moved frame). Measured
+/// 2026-12-12 with the defaults: 29 of 30 correct, none wrong. The floors sit below that.
+#[test]
+fn intel_case_queries_stay_right() {
+    let dir = shared_data().join("cases/intel");
+    let grid = map_server::read_map(&dir.join("map.yaml")).unwrap().grid;
+    let scans: Vec<Scan> = carmen::open_laser_scans(&dir.join("queries.clf"))
+        .unwrap()
+        .map(|r| r.unwrap().scan)
+        .collect();
+    let references: Vec<_> = read_reference_csv(&dir.join("gt.csv"))
+        .unwrap()
+        .into_iter()
+        .filter(|r| r.localizable)
+        .step_by(10)
+        .collect();
+    let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+    let (mut correct, mut wrong) = (0, 0);
+    for r in &references {
+        let answer = index.localize(&scans[r.index], Method::Auto);
+        let localized = (answer.status == Status::Localized)
+            .then_some(())
+            .and(answer.map_from_laser);
+        match classify(localized.as_ref(), &r.map_from_laser).0 {
+            Outcome::Correct => correct += 1,
+            Outcome::Wrong => wrong += 1,
+            Outcome::Abstained => {}
+        }
+    }
+    eprintln!(
+        "intel case, every 10th localizable query: {correct} correct, {wrong} wrong of {}",
+        references.len()
+    );
+    assert_eq!(references.len(), 30);
+    assert!(correct >= 26, "{correct} of 30 correct");
+    assert!(wrong <= 1, "{wrong} wrong");
+}
+
+/// The same scans from a ROS 2 bag and from a CARMEN log get the same answers: the CARMEN reader
+/// rounds beam angles to float32 as a LaserScan carries them, so the scans are the same.
+#[test]
+fn a_bag_and_a_log_of_the_same_scans_give_the_same_answers() {
+    let dir = shared_data().join("cases/intel");
+    let grid = map_server::read_map(&dir.join("map.yaml")).unwrap().grid;
+    let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+    let read = |path: std::path::PathBuf| -> Vec<Scan> {
+        cifloc::io::open_scans(&path, None)
+            .unwrap()
+            .step_by(23)
+            .map(|r| r.unwrap().scan)
+            .collect()
+    };
+    let from_bag = read(dir.join("queries_ros2"));
+    let from_log = read(dir.join("queries.clf"));
+    assert_eq!(from_bag.len(), 20);
+    for (b, l) in from_bag.iter().zip(&from_log) {
+        let (a, c) = (
+            index.localize(b, Method::Auto),
+            index.localize(l, Method::Auto),
+        );
+        assert_eq!(a.status, c.status);
+        assert_eq!(b.ranges_m, l.ranges_m);
+        assert_eq!(
+            (b.angle_min_rad, b.angle_increment_rad),
+            (l.angle_min_rad, l.angle_increment_rad)
+        );
+        assert_eq!(a.map_from_laser, c.map_from_laser);
+        assert_eq!(a.score, c.score);
+    }
+}
