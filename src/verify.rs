@@ -20,10 +20,6 @@ use serde::{Deserialize, Serialize};
 pub struct VerifyConfig {
     /// An endpoint within this distance of an occupied cell counts as explained [m].
     pub hit_distance_m: f64,
-    /// When positive, the score credits each endpoint exp(-d^2 / (2 sigma^2)) for its distance d to the
-    /// nearest occupied cell instead of 0 or 1 [m]: a hit count ties between distinct poses in
-    /// corridors, a likelihood rarely does. 0 keeps the plain hit fraction.
-    pub hit_sigma_m: f64,
     /// A beam passes through a wall when an occupied cell lies on it more than this before its
     /// endpoint [m]: covers the wall thickness and pose error.
     pub through_wall_margin_m: f64,
@@ -47,7 +43,6 @@ impl Default for VerifyConfig {
     fn default() -> Self {
         Self {
             hit_distance_m: 0.1,
-            hit_sigma_m: 0.0,
             through_wall_margin_m: 0.3,
             through_wall_penalty: 2.0,
             max_check_range_m: 30.0,
@@ -68,7 +63,6 @@ impl VerifyConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let fields = [
             ("hit_distance_m", self.hit_distance_m),
-            ("hit_sigma_m", self.hit_sigma_m),
             ("through_wall_margin_m", self.through_wall_margin_m),
             ("through_wall_penalty", self.through_wall_penalty),
             ("max_check_range_m", self.max_check_range_m),
@@ -142,12 +136,6 @@ impl Verifier {
                 .at_point(&laser)
                 .is_some_and(|d| d as f64 >= c.min_clearance_m);
         let (mut valid, mut hits, mut checked, mut through) = (0usize, 0usize, 0usize, 0usize);
-        let mut likelihood = 0.0;
-        let inv_two_sigma2 = if c.hit_sigma_m > 0.0 {
-            0.5 / (c.hit_sigma_m * c.hit_sigma_m)
-        } else {
-            0.0
-        };
         let step_min = 0.5 * self.grid.resolution_m();
         for i in 0..scan.len() {
             let Some(r) = scan.valid_range(i) else {
@@ -157,12 +145,12 @@ impl Verifier {
             let a = scan.beam_angle(i) + heading(map_from_laser);
             let direction = nalgebra::Vector2::new(a.cos(), a.sin());
             let end = laser + direction * r;
-            if let Some(d) = self.distances.at_point(&end) {
-                let d = d as f64;
-                if d <= c.hit_distance_m {
-                    hits += 1;
-                }
-                likelihood += (-d * d * inv_two_sigma2).exp();
+            if self
+                .distances
+                .at_point(&end)
+                .is_some_and(|d| d as f64 <= c.hit_distance_m)
+            {
+                hits += 1;
             }
             if r > c.max_check_range_m || r <= c.through_wall_margin_m {
                 continue;
@@ -193,13 +181,8 @@ impl Verifier {
         }
         let hit_fraction = hits as f64 / valid as f64;
         let through_wall_fraction = through as f64 / checked.max(1) as f64;
-        let explained = if c.hit_sigma_m > 0.0 {
-            likelihood / valid as f64
-        } else {
-            hit_fraction
-        };
         let score = if laser_in_free_space {
-            (explained - c.through_wall_penalty * through_wall_fraction).max(0.0)
+            (hit_fraction - c.through_wall_penalty * through_wall_fraction).max(0.0)
         } else {
             0.0
         };
