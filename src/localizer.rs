@@ -32,6 +32,9 @@ pub struct LayeringConfig {
     pub accept_margin: f64,
     /// Scans with fewer valid beams are `not_found` at once.
     pub min_valid_beams: usize,
+    /// The fallback's initial bound is the fast path's best pose scored by branch and bound, times this
+    /// (0 disables the seed).
+    pub bnb_bound_factor: f64,
 }
 
 impl Default for LayeringConfig {
@@ -42,6 +45,7 @@ impl Default for LayeringConfig {
             accept_score: 0.8,
             accept_margin: 0.25,
             min_valid_beams: 20,
+            bnb_bound_factor: 0.75,
         }
     }
 }
@@ -333,7 +337,19 @@ impl MapIndex {
         }
         stats.fallback_ran = true;
         let t = Instant::now();
-        let result = self.bnb.search(scan, None);
+        // Seed the bound with the fast path's best, in the search's own score, scaled like the search's
+        // relative floor (`min_relative_score`): it prunes from the start yet keeps the runner-ups the
+        // decision needs.
+        let bound = candidates
+            .iter()
+            .map(|c| c.score.score)
+            .zip(&candidates)
+            .max_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, best)| {
+                let points = self.bnb.scan_points(scan);
+                self.bnb.score_pose(&points, &best.map_from_laser) * self.layering.bnb_bound_factor
+            });
+        let result = self.bnb.search(scan, bound);
         stats.bnb_ms = ms(t);
         stats.bnb_candidates = result.candidates.len();
         let t = Instant::now();

@@ -193,6 +193,13 @@ fn simulated_scans_are_found_within_one_cell_and_one_step() {
                 "{again} vs {}",
                 best.score
             );
+            // score_pose (the fast path's seed) agrees with both.
+            let seeded = matcher.score_pose(&matcher.scan_points(&scan), &best.map_from_laser);
+            assert!(
+                (seeded - best.score).abs() < 1e-9,
+                "{seeded} vs {}",
+                best.score
+            );
             // Candidates are mutually distinct and sorted.
             for (i, a) in result.candidates.iter().enumerate() {
                 assert!(a.score >= result.score_threshold);
