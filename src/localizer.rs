@@ -13,7 +13,7 @@ use crate::map::OccupancyGrid;
 use crate::resample::{ResampleConfig, Resampler};
 use crate::scan::Scan;
 use crate::triangles::{MapFeatures, TriangleConfig};
-use crate::verify::{PoseScore, Status, Verifier, VerifyConfig};
+use crate::verify::{Decision, PoseScore, Status, Verifier, VerifyConfig};
 use nalgebra::{Matrix3, Point2};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -396,29 +396,32 @@ impl MapIndex {
         }
     }
 
-    /// Whether the fast path's best verified candidate is good enough to skip the fallback.
-    fn confident(&self, candidates: &[Candidate]) -> bool {
+    /// The decision over verified candidates (indices into `candidates`).
+    fn decide(&self, candidates: &[Candidate]) -> Decision {
         let scored: Vec<(Pose2, PoseScore)> = candidates
             .iter()
             .map(|c| (c.map_from_laser, c.score))
             .collect();
-        let decision = self.verifier.decide(&scored);
+        self.verifier.decide(&scored)
+    }
+
+    /// Whether the fast path's best verified candidate is good enough to skip the fallback.
+    fn confident(&self, candidates: &[Candidate]) -> bool {
+        let decision = self.decide(candidates);
         let Some(best) = decision.best else {
             return false;
         };
-        let best_score = scored[best].1.score;
-        let runner = decision.runner_up.map_or(0.0, |i| scored[i].1.score);
+        let best_score = candidates[best].score.score;
+        let runner = decision
+            .runner_up
+            .map_or(0.0, |i| candidates[i].score.score);
         decision.status == Status::Localized
             && best_score >= self.layering.accept_score
             && best_score - runner >= self.layering.accept_margin
     }
 
     fn answer(&self, candidates: &[Candidate], stats: LocalizeStats) -> Localization {
-        let scored: Vec<(Pose2, PoseScore)> = candidates
-            .iter()
-            .map(|c| (c.map_from_laser, c.score))
-            .collect();
-        let decision = self.verifier.decide(&scored);
+        let decision = self.decide(candidates);
         let best = decision.best.map(|i| &candidates[i]);
         let runner_up = decision.runner_up.map(|i| RunnerUp {
             map_from_laser: candidates[i].map_from_laser,

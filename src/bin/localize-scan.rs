@@ -395,12 +395,7 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
     if args.log.is_empty() && args.case.is_empty() {
         bail!("give --log CORRECTED_LOG or --case DIR (several allowed)");
     }
-    if let Some(threads) = args.threads {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads.max(1))
-            .build_global()
-            .context("setting up the worker threads")?;
-    }
+    set_threads(args.threads)?;
     let config = load_config(args.config.as_deref())?;
     let mut cases = Vec::new();
     for log in &args.log {
@@ -719,6 +714,17 @@ fn print_scan_summary(path: &Path, topic: Option<&str>) -> Result<()> {
     Ok(())
 }
 
+/// Sizes rayon's pool (default: all cores).
+fn set_threads(threads: Option<usize>) -> Result<()> {
+    if let Some(threads) = threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.max(1))
+            .build_global()
+            .context("setting up the worker threads")?;
+    }
+    Ok(())
+}
+
 /// The localizer settings: defaults, overridden by a TOML file when given.
 fn load_config(path: Option<&Path>) -> Result<LocalizerConfig> {
     let Some(path) = path else {
@@ -735,12 +741,7 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
     let (Some(map_path), Some(scans_path)) = (&args.map, &args.scans) else {
         bail!("give --map MAP.yaml and --scans QUERIES, or a subcommand (build-map, info); see --help");
     };
-    if let Some(threads) = args.threads {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads.max(1))
-            .build_global()
-            .context("setting up the worker threads")?;
-    }
+    set_threads(args.threads)?;
     let started = Instant::now();
     let map = map_server::read_map(map_path)?;
     eprintln!(

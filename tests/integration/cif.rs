@@ -4,6 +4,7 @@
 //! Measurements (`cargo test --test cif -- --nocapture` prints them; `cargo test --test cif -- --ignored
 //! --nocapture` runs the parameter sweep that chose the defaults).
 
+use crate::common::{cast_ray, Segment};
 use cifloc::cif::{CifConfig, CifExtractor, Descriptor};
 use cifloc::geometry::{angle_diff, pose2, Pose2};
 use cifloc::keypoints::{Keypoint, KeypointConfig, KeypointDetector, KeypointKind};
@@ -49,8 +50,6 @@ impl Pipeline {
 // ---------------------------------------------------------------------------------------------------------
 // A tiny 2D ray caster over line segments (world frame).
 
-type Segment = (Point2<f64>, Point2<f64>);
-
 fn p(x: f64, y: f64) -> Point2<f64> {
     Point2::new(x, y)
 }
@@ -60,26 +59,6 @@ fn polygon(corners: &[Point2<f64>]) -> Vec<Segment> {
     (0..corners.len())
         .map(|i| (corners[i], corners[(i + 1) % corners.len()]))
         .collect()
-}
-
-/// Range along the ray from `origin` in direction `angle` to the nearest segment, if any.
-fn cast_ray(segments: &[Segment], origin: Point2<f64>, angle: f64) -> Option<f64> {
-    let d = nalgebra::Vector2::new(angle.cos(), angle.sin());
-    let mut best: Option<f64> = None;
-    for (a, b) in segments {
-        let e = b - a;
-        let denom = d.x * e.y - d.y * e.x;
-        if denom.abs() < 1e-12 {
-            continue;
-        }
-        let w = a - origin;
-        let t = (w.x * e.y - w.y * e.x) / denom;
-        let s = (w.x * d.y - w.y * d.x) / denom;
-        if t > 1e-9 && (0.0..=1.0).contains(&s) && best.is_none_or(|bt| t < bt) {
-            best = Some(t);
-        }
-    }
-    best
 }
 
 /// Scan of `segments` from `world_from_laser`; `noise_m` is the half-width of uniform range noise.

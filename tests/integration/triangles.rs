@@ -3,7 +3,7 @@
 //!
 //! `cargo test --test integration triangles -- --nocapture` prints the measurements.
 
-use crate::common::shared_data;
+use crate::common::{cast_ray, shared_data, Segment};
 use cifloc::cif::{CifConfig, CifExtractor, Descriptor, DESCRIPTOR_LEN};
 use cifloc::geometry::{pose2, pose_error, Pose2};
 use cifloc::io::carmen::open_laser_scans;
@@ -13,7 +13,7 @@ use cifloc::map::{Cell, OccupancyGrid, FREE, OCCUPIED, UNKNOWN};
 use cifloc::resample::{ResampleConfig, Resampler};
 use cifloc::triangles::{Hypothesis, HypothesisSource, MapFeatures, MapKeypoint, TriangleConfig};
 use cifloc::Scan;
-use nalgebra::{Point2, Vector2};
+use nalgebra::Point2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::PI;
@@ -248,8 +248,6 @@ fn bad_config_is_rejected() {
 // ---------------------------------------------------------------------------------------------------------
 // A synthetic building drawn into a grid, and a scan ray-cast from a known pose against the same walls.
 
-type Segment = (Point2<f64>, Point2<f64>);
-
 fn p(x: f64, y: f64) -> Point2<f64> {
     Point2::new(x, y)
 }
@@ -323,25 +321,6 @@ fn building_grid() -> OccupancyGrid {
         }
     }
     grid
-}
-
-fn cast_ray(segments: &[Segment], origin: Point2<f64>, angle: f64) -> Option<f64> {
-    let d = Vector2::new(angle.cos(), angle.sin());
-    let mut best: Option<f64> = None;
-    for (a, b) in segments {
-        let e = b - a;
-        let denom = d.x * e.y - d.y * e.x;
-        if denom.abs() < 1e-12 {
-            continue;
-        }
-        let w = a - origin;
-        let t = (w.x * e.y - w.y * e.x) / denom;
-        let s = (w.x * d.y - w.y * d.x) / denom;
-        if t > 1e-9 && (0.0..=1.0).contains(&s) && best.is_none_or(|bt| t < bt) {
-            best = Some(t);
-        }
-    }
-    best
 }
 
 /// A 180-degree, 1-degree scan (the Intel laser) from `map_from_laser` with uniform noise of +-`noise_m`.
