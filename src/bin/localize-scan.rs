@@ -379,7 +379,7 @@ fn eval_case_from_dir(dir: &Path) -> Result<EvalCase> {
     }
     let name = dir
         .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
+        .map(|n| format!("case {}", n.to_string_lossy()))
         .unwrap_or_default();
     Ok(EvalCase {
         name,
