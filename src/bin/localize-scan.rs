@@ -51,6 +51,9 @@ struct EvalArgs {
     /// ../shared/data/cases.
     #[arg(long, value_name = "DIR")]
     case: Vec<PathBuf>,
+    /// Every `*-corrected.log.gz` in this folder, in name order (e.g. ../shared/data/radish-corrected).
+    #[arg(long, value_name = "DIR")]
+    all: Option<PathBuf>,
     /// Methods to compare, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "auto")]
     methods: Vec<Method>,
@@ -392,19 +395,35 @@ fn eval_case_from_dir(dir: &Path) -> Result<EvalCase> {
 fn run_eval(args: &EvalArgs) -> Result<()> {
     use cifloc::eval::{classify, summarize, Scored, Summary};
     use rayon::prelude::*;
-    if args.log.is_empty() && args.case.is_empty() {
-        bail!("give --log CORRECTED_LOG or --case DIR (several allowed)");
+    let mut logs = args.log.clone();
+    if let Some(dir) = &args.all {
+        let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("{}: cannot list the folder", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.to_string_lossy().ends_with("-corrected.log.gz"))
+            .collect();
+        if found.is_empty() {
+            bail!("{}: no *-corrected.log.gz in this folder", dir.display());
+        }
+        found.sort();
+        logs.extend(found);
+    }
+    if logs.is_empty() && args.case.is_empty() {
+        bail!("give --log CORRECTED_LOG, --all DIR or --case DIR (several allowed)");
     }
     set_threads(args.threads)?;
     let config = load_config(args.config.as_deref())?;
     let mut cases = Vec::new();
-    for log in &args.log {
+    for log in &logs {
         cases.push(eval_case_from_log(log)?);
     }
     for dir in &args.case {
         cases.push(eval_case_from_dir(dir)?);
     }
     let mut results = Vec::new();
+    // The estimated trajectory per building and method, TUM format (`stamp x y z qx qy qz qw`, as
+    // `evo` reads it): localized answers only.
+    let mut trajectories: Vec<(String, String)> = Vec::new();
     let mut table: Vec<(String, Method, Summary, f64, f64)> = Vec::new();
     let mut totals: std::collections::BTreeMap<String, Vec<Scored>> = Default::default();
     for case in &cases {
@@ -427,6 +446,7 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
                 .collect();
             let mut scored = Vec::new();
             let mut fast = 0usize;
+            let mut tum = String::new();
             for (&k, a) in chosen.iter().zip(&answers) {
                 let reference = case.references[k].as_ref().map(|r| r.map_from_laser);
                 let Some(reference) = reference else { continue };
@@ -434,6 +454,17 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
                     .then_some(())
                     .and(a.map_from_laser);
                 let (outcome, errors) = classify(localized.as_ref(), &reference);
+                if let Some(p) = localized {
+                    let half = heading(&p) / 2.0;
+                    tum.push_str(&format!(
+                        "{:.6} {} {} 0 0 0 {} {}\n",
+                        case.queries[k].scan.stamp_s,
+                        p.translation.x,
+                        p.translation.y,
+                        half.sin(),
+                        half.cos()
+                    ));
+                }
                 if !a.stats.fallback_ran {
                     fast += 1;
                 }
@@ -457,6 +488,14 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
                 line["error_deg"] = errors.map(|e| e.1.to_degrees()).into();
                 results.push(line);
             }
+            trajectories.push((
+                format!(
+                    "{}-{}.tum",
+                    case.name.replace(' ', "-"),
+                    format!("{method:?}").to_lowercase()
+                ),
+                tum,
+            ));
             let fast_share = 100.0 * fast as f64 / scored.len().max(1) as f64;
             table.push((
                 case.name.clone(),
@@ -519,6 +558,9 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
             text.push('\n');
         }
         std::fs::write(out.join("results.jsonl"), text)?;
+        for (name, tum) in &trajectories {
+            std::fs::write(out.join(name), tum)?;
+        }
         let summary: Vec<_> = rows
             .iter()
             .map(|(name, method, s, fast, _)| serde_json::json!({"building": name, "method": method, "summary": s, "fast_path_pct": fast}))

@@ -231,3 +231,59 @@ fn bad_inputs_name_the_file_and_exit_nonzero() {
         assert!(!stderr(&out).contains("panicked"), "{}", stderr(&out));
     }
 }
+
+#[test]
+fn eval_on_a_case_writes_results_that_add_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = shared_data().join("cases/intel");
+    let out = run(&[
+        "eval",
+        "--case",
+        case.to_str().unwrap(),
+        "--every",
+        "50",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let table = stdout(&out);
+    let row = table
+        .lines()
+        .find(|l| l.starts_with("| case intel | auto |"))
+        .unwrap_or_else(|| panic!("{table}"));
+    let n: usize = row.split('|').nth(3).unwrap().trim().parse().unwrap();
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("results.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), n);
+    // Only localizable queries with index a multiple of 50 were run.
+    assert!(lines.iter().all(|l| l["index"].as_u64().unwrap() % 50 == 0));
+    // The table's correct share is what the EVAL.md rule gives on the written lines.
+    let correct = lines
+        .iter()
+        .filter(|l| {
+            l["status"] == "localized"
+                && l["error_m"].as_f64().unwrap() <= 0.30
+                && l["error_deg"].as_f64().unwrap() <= 3.0
+        })
+        .count();
+    assert!(lines.iter().all(|l| (l["outcome"] == "correct")
+        == (l["status"] == "localized"
+            && l["error_m"].as_f64().is_some_and(|e| e <= 0.30)
+            && l["error_deg"].as_f64().is_some_and(|e| e <= 3.0))));
+    let pct: f64 = row.split('|').nth(4).unwrap().trim().parse().unwrap();
+    assert!(
+        (pct - 100.0 * correct as f64 / n as f64).abs() < 0.06,
+        "{row}"
+    );
+    let localized = lines.iter().filter(|l| l["status"] == "localized").count();
+    let tum = std::fs::read_to_string(dir.path().join("case-intel-auto.tum")).unwrap();
+    assert_eq!(tum.lines().count(), localized);
+    assert!(tum.lines().all(|l| l.split_whitespace().count() == 8));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary[0]["summary"]["n"].as_u64(), Some(n as u64));
+}
