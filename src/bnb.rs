@@ -761,22 +761,8 @@ impl BnbMatcher {
         let local = self.traverse(&space, &coarse, &bound);
         result.stats.nodes_expanded = local.nodes_expanded;
         result.stats.leaves_scored = local.leaves_scored;
-        let mut leaves = local.accepted;
-        leaves.sort_unstable_by_key(Node::key);
-        let mut picks: Vec<Node> = leaves.first().copied().into_iter().collect();
-        if let Some(best) = picks.first() {
-            let floor = space.runner_up_floor(best.score);
-            leaves.retain(|l| l.score >= floor);
-            space.greedy_distinct(&leaves, &mut picks, self.config.max_candidates_returned);
-        }
-        result.candidates = picks.iter().map(|n| self.candidate(&space, n)).collect();
-        result.status = if result.candidates.is_empty() {
-            BnbStatus::NothingAboveThreshold
-        } else {
-            BnbStatus::Found
-        };
-        result.elapsed = started.elapsed();
-        result
+        let leaves = local.accepted;
+        self.finish(&space, leaves, result, started)
     }
 
     /// The brute-force reference: scores every leaf of the same discretisation and applies the same
@@ -793,7 +779,7 @@ impl BnbMatcher {
             result.elapsed = started.elapsed();
             return result;
         }
-        let mut leaves: Vec<Node> = (0..space.offsets.len())
+        let leaves: Vec<Node> = (0..space.offsets.len())
             .into_par_iter()
             .flat_map_iter(|h| {
                 let mut out = Vec::new();
@@ -817,6 +803,20 @@ impl BnbMatcher {
         result.stats.leaves_scored = (space.offsets.len() as u64)
             * ((space.col_max - space.col_min + 1) as u64)
             * ((space.row_max - space.row_min + 1) as u64);
+        self.finish(&space, leaves, result, started)
+    }
+
+    /// Points, headings, window and threshold of one search; `Some(status)` when there is nothing
+    /// to search.
+    /// Shared end of both searches: the best leaf, then the best distinct ones above the runner-up
+    /// floor, best first.
+    fn finish(
+        &self,
+        space: &SearchSpace,
+        mut leaves: Vec<Node>,
+        mut result: BnbResult,
+        started: Instant,
+    ) -> BnbResult {
         leaves.sort_unstable_by_key(Node::key);
         let mut picks: Vec<Node> = leaves.first().copied().into_iter().collect();
         if let Some(best) = picks.first() {
@@ -824,7 +824,7 @@ impl BnbMatcher {
             leaves.retain(|l| l.score >= floor);
             space.greedy_distinct(&leaves, &mut picks, self.config.max_candidates_returned);
         }
-        result.candidates = picks.iter().map(|n| self.candidate(&space, n)).collect();
+        result.candidates = picks.iter().map(|n| self.candidate(space, n)).collect();
         result.status = if result.candidates.is_empty() {
             BnbStatus::NothingAboveThreshold
         } else {
@@ -834,8 +834,6 @@ impl BnbMatcher {
         result
     }
 
-    /// Points, headings, window and threshold of one search; `Some(status)` when there is nothing
-    /// to search.
     fn prepare(
         &self,
         scan: &Scan,
