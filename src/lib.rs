@@ -15,7 +15,13 @@
 //!
 //! ## Layout
 //! [`io`] is the only module that touches files; [`geometry`], [`scan`] and [`map`] hold the types the
-//! stages pass; [`build_map`] ray-casts a corrected log into a grid.
+//! stages pass; [`build_map`] ray-casts a corrected log into a grid. The pipeline, one stage a module:
+//! [`resample`] (scan -> polylines) -> [`keypoints`] -> [`cif`] (descriptors) -> [`triangles`] (map
+//! keypoints from virtual scans, triangle and pair matching -> hypotheses) -> [`icp`] (weighted
+//! refinement) -> [`verify`] (scores and the decision); [`bnb`] is the exhaustive fallback producing
+//! candidates for the same ICP and verification; [`localizer`] builds the map side once
+//! ([`localizer::MapIndex::build`]) and layers the paths per scan; [`eval`] scores answers as
+//! `../shared/EVAL.md` says.
 #![warn(missing_docs)]
 // Units are written in brackets, `[m]`, `[rad]`, which rustdoc would otherwise read as links.
 #![allow(rustdoc::broken_intra_doc_links)]
