@@ -225,11 +225,11 @@ impl MapIndex {
         let extractor = CifExtractor::new(config.cif)?;
         let t = Instant::now();
         let verifier = Verifier::new(grid, config.verify.clone())?;
-        let verify_ms = ms(t);
+        let verify_ms = elapsed_ms(t);
         let t = Instant::now();
         let features =
             MapFeatures::build(grid, &resampler, &detector, &extractor, &config.triangles)?;
-        let features_ms = ms(t);
+        let features_ms = elapsed_ms(t);
         let t = Instant::now();
         let map_features: Vec<Feature> = features
             .keypoints()
@@ -242,10 +242,10 @@ impl MapIndex {
         let points = grid.occupied_points();
         let map_points = points.len();
         let icp = IcpMap::new(points, map_features, config.icp.clone())?;
-        let icp_ms = ms(t);
+        let icp_ms = elapsed_ms(t);
         let t = Instant::now();
         let bnb = BnbMatcher::new(grid, &config.bnb)?;
-        let bnb_ms = ms(t);
+        let bnb_ms = elapsed_ms(t);
         let stats = IndexStats {
             verify_ms,
             features_ms,
@@ -281,7 +281,7 @@ impl MapIndex {
             ..LocalizeStats::default()
         };
         if stats.valid_beams < self.layering.min_valid_beams {
-            stats.total_ms = ms(started);
+            stats.total_ms = elapsed_ms(started);
             return self.answer(&[], stats);
         }
         let t = Instant::now();
@@ -307,11 +307,11 @@ impl MapIndex {
                     descriptor: d.histograms.to_vec(),
                 })
                 .collect();
-            stats.features_ms = ms(t);
+            stats.features_ms = elapsed_ms(t);
             let t = Instant::now();
             let hypotheses = self.features.hypotheses(&descriptors);
             stats.cif_hypotheses = hypotheses.len();
-            stats.hypotheses_ms = ms(t);
+            stats.hypotheses_ms = elapsed_ms(t);
             let t = Instant::now();
             let poses: Vec<Pose2> = hypotheses
                 .iter()
@@ -326,14 +326,14 @@ impl MapIndex {
                 PathName::Cif,
                 &mut candidates,
             );
-            stats.refine_ms += ms(t);
+            stats.refine_ms += elapsed_ms(t);
             if method == Method::Cif || self.confident(&candidates) {
                 stats.verified = candidates.len();
-                stats.total_ms = ms(started);
+                stats.total_ms = elapsed_ms(started);
                 return self.answer(&candidates, stats);
             }
         } else {
-            stats.features_ms = ms(t);
+            stats.features_ms = elapsed_ms(t);
         }
         stats.fallback_ran = true;
         let t = Instant::now();
@@ -350,7 +350,7 @@ impl MapIndex {
                 self.bnb.score_pose(&points, &best.map_from_laser) * self.layering.bnb_bound_factor
             });
         let result = self.bnb.search(scan, bound);
-        stats.bnb_ms = ms(t);
+        stats.bnb_ms = elapsed_ms(t);
         stats.bnb_candidates = result.candidates.len();
         let t = Instant::now();
         let poses: Vec<Pose2> = result
@@ -367,9 +367,9 @@ impl MapIndex {
             PathName::Bnb,
             &mut candidates,
         );
-        stats.refine_ms += ms(t);
+        stats.refine_ms += elapsed_ms(t);
         stats.verified = candidates.len();
-        stats.total_ms = ms(started);
+        stats.total_ms = elapsed_ms(started);
         self.answer(&candidates, stats)
     }
 
@@ -445,6 +445,6 @@ impl MapIndex {
     }
 }
 
-fn ms(since: Instant) -> f64 {
+fn elapsed_ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
