@@ -440,10 +440,26 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
                 Method::Cif => LocalizeMethod::Cif,
                 Method::Bnb => LocalizeMethod::Bnb,
             };
+            let progress = indicatif::ProgressBar::new(chosen.len() as u64).with_style(
+                indicatif::ProgressStyle::with_template(
+                    "{msg} [{bar:30}] {pos}/{len} queries, {elapsed}",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            progress.set_message(format!(
+                "{} {}",
+                case.name,
+                format!("{method:?}").to_lowercase()
+            ));
             let answers: Vec<Localization> = chosen
                 .par_iter()
-                .map(|&k| index.localize(&case.queries[k].scan, m))
+                .map(|&k| {
+                    let answer = index.localize(&case.queries[k].scan, m);
+                    progress.inc(1);
+                    answer
+                })
                 .collect();
+            progress.finish_and_clear();
             let mut scored = Vec::new();
             let mut fast = 0usize;
             let mut tum = String::new();
