@@ -5,8 +5,9 @@
 //! limit and mark nothing.
 
 use crate::error::{ConfigError, MapError};
+use crate::geometry::pose2;
 use crate::geometry::Pose2;
-use crate::map::{axis_aligned_origin, OccupancyGrid, FREE, MAX_CELLS, OCCUPIED, UNKNOWN};
+use crate::map::{OccupancyGrid, FREE, MAX_CELLS, OCCUPIED, UNKNOWN};
 use crate::scan::Scan;
 use nalgebra::Point2;
 use serde::{Deserialize, Serialize};
@@ -177,13 +178,8 @@ where
         .into());
     }
     let (width, height) = (width_f as usize, height_f as usize);
-    let mut grid = OccupancyGrid::filled(
-        width,
-        height,
-        res,
-        axis_aligned_origin(origin_x, origin_y),
-        UNKNOWN,
-    )?;
+    let mut grid =
+        OccupancyGrid::filled(width, height, res, pose2(origin_x, origin_y, 0.0), UNKNOWN)?;
     let mut log_odds = vec![0.0f32; width * height];
     let mut observed = vec![false; width * height];
     let to_cell = |p: &Point2<f64>| -> (i64, i64) {
@@ -262,7 +258,6 @@ fn bresenham(a: (i64, i64), b: (i64, i64)) -> impl Iterator<Item = (i64, i64)> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::pose2;
     use crate::map::{Cell, CellState};
 
     #[test]

@@ -313,16 +313,15 @@ impl MapIndex {
             stats.cif_hypotheses = hypotheses.len();
             stats.hypotheses_ms = elapsed_ms(t);
             let t = Instant::now();
-            let poses: Vec<Pose2> = hypotheses
+            let poses = hypotheses
                 .iter()
                 .take(self.layering.max_cif_hypotheses)
-                .map(|h| h.map_from_laser)
-                .collect();
+                .map(|h| h.map_from_laser);
             self.refine_and_verify(
                 scan,
                 &points,
                 &scan_features,
-                &poses,
+                poses,
                 PathName::Cif,
                 &mut candidates,
             );
@@ -353,17 +352,16 @@ impl MapIndex {
         stats.bnb_ms = elapsed_ms(t);
         stats.bnb_candidates = result.candidates.len();
         let t = Instant::now();
-        let poses: Vec<Pose2> = result
+        let poses = result
             .candidates
             .iter()
             .take(self.layering.max_bnb_candidates)
-            .map(|c| c.map_from_laser)
-            .collect();
+            .map(|c| c.map_from_laser);
         self.refine_and_verify(
             scan,
             &points,
             &scan_features,
-            &poses,
+            poses,
             PathName::Bnb,
             &mut candidates,
         );
@@ -378,12 +376,12 @@ impl MapIndex {
         scan: &Scan,
         points: &[Point2<f64>],
         scan_features: &[Feature],
-        poses: &[Pose2],
+        poses: impl Iterator<Item = Pose2>,
         method: PathName,
         out: &mut Vec<Candidate>,
     ) {
         for pose in poses {
-            let Some(refined) = self.icp.refine(points, scan_features, pose) else {
+            let Some(refined) = self.icp.refine(points, scan_features, &pose) else {
                 continue;
             };
             let score = self.verifier.score(scan, &refined.map_from_laser);

@@ -6,7 +6,7 @@
 //! exactly like the `origin: [x, y, yaw]` of a map_server YAML.
 
 use crate::error::MapError;
-use crate::geometry::{pose2, Pose2};
+use crate::geometry::Pose2;
 use nalgebra::Point2;
 
 /// Value of an unknown cell (ROS convention).
@@ -383,14 +383,10 @@ fn distance_transform_1d(f: &[f64], d: &mut [f64], s: &mut Scratch) {
     }
 }
 
-/// A grid frame with no rotation whose corner sits at (x, y) [m].
-pub fn axis_aligned_origin(x_m: f64, y_m: f64) -> Pose2 {
-    pose2(x_m, y_m, 0.0)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::pose2;
     use rand::{Rng, SeedableRng};
 
     #[test]

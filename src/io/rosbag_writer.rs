@@ -12,7 +12,24 @@ use std::fs;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-const LASER_SCAN_DEFINITION: &str = "\
+/// The `std_msgs/Header` and `builtin_interfaces/Time` sections both message definitions embed.
+macro_rules! header_sections {
+    () => {
+        "\
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"
+    };
+}
+
+const LASER_SCAN_DEFINITION: &str = concat!(
+    "\
 std_msgs/Header header
 float32 angle_min
 float32 angle_max
@@ -23,29 +40,19 @@ float32 range_min
 float32 range_max
 float32[] ranges
 float32[] intensities
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-";
+",
+    header_sections!()
+);
 
-const ODOMETRY_DEFINITION: &str = "\
+const ODOMETRY_DEFINITION: &str = concat!(
+    "\
 std_msgs/Header header
 string child_frame_id
 geometry_msgs/PoseWithCovariance pose
 geometry_msgs/TwistWithCovariance twist
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
+",
+    header_sections!(),
+    "\
 ================================================================================
 MSG: geometry_msgs/PoseWithCovariance
 geometry_msgs/Pose pose
@@ -78,7 +85,8 @@ MSG: geometry_msgs/Vector3
 float64 x
 float64 y
 float64 z
-";
+"
+);
 
 /// Little-endian CDR with offsets aligned relative to the end of the 4-byte encapsulation header.
 struct CdrWriter {
