@@ -276,6 +276,7 @@ impl MapIndex {
     /// Localizes one scan with no initial guess.
     pub fn localize(&self, scan: &Scan, method: Method) -> Localization {
         let started = Instant::now();
+        let scan = &scan.with_canonical_angles();
         let mut stats = LocalizeStats {
             valid_beams: scan.valid_count(),
             ..LocalizeStats::default()

@@ -34,6 +34,21 @@ impl Scan {
         self.ranges_m.is_empty()
     }
 
+    /// The scan with `angle_min` and `angle_increment` rounded to 16 significant bits.
+    ///
+    /// A LaserScan stores its angles as float32, and converters of the same log disagree in the last
+    /// bit (`(pi / 179) as f32` or `pi_f32 / 179.0`: the real Intel bag and the Intel case bag differ so).
+    /// The pipeline's thresholds turn such a 1e-9 rad difference into a different answer for about one
+    /// scan in 150; computing beam directions from the rounded angles gives both the same input. The
+    /// rounding moves the last beam of a 180-beam scan by at most 3e-5 rad (1 mm at 30 m).
+    pub fn with_canonical_angles(&self) -> Scan {
+        Scan {
+            angle_min_rad: round_significant_bits(self.angle_min_rad, 16),
+            angle_increment_rad: round_significant_bits(self.angle_increment_rad, 16),
+            ..self.clone()
+        }
+    }
+
     /// Angle of beam `i` [rad].
     pub fn beam_angle(&self, i: usize) -> f64 {
         self.angle_min_rad + i as f64 * self.angle_increment_rad
@@ -76,6 +91,16 @@ impl Scan {
     }
 }
 
+/// `x` rounded to `bits` significant bits of mantissa (0, NaN and infinities unchanged).
+fn round_significant_bits(x: f64, bits: i32) -> f64 {
+    if x == 0.0 || !x.is_finite() {
+        return x;
+    }
+    let exponent = x.abs().log2().floor() as i32;
+    let step = 2f64.powi(exponent + 1 - bits);
+    (x / step).round() * step
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -89,6 +114,30 @@ mod tests {
             range_max_m: 80.0,
             ranges_m: ranges,
         }
+    }
+
+    #[test]
+    fn canonical_angles_agree_across_float32_conventions() {
+        for n in [180usize, 181, 361, 541, 1081] {
+            let of = |increment: f32| Scan {
+                angle_min_rad: -std::f64::consts::FRAC_PI_2 as f32 as f64,
+                angle_increment_rad: increment as f64,
+                ..scan(vec![1.0; n])
+            };
+            let rounded_f64 = of((std::f64::consts::PI / (n - 1) as f64) as f32);
+            let f32_arithmetic = of(std::f32::consts::PI / (n - 1) as f32);
+            let (a, b) = (
+                rounded_f64.with_canonical_angles(),
+                f32_arithmetic.with_canonical_angles(),
+            );
+            assert_eq!(a.angle_increment_rad, b.angle_increment_rad, "{n} beams");
+            assert_eq!(a.angle_min_rad, b.angle_min_rad, "{n} beams");
+            let last = n - 1;
+            assert!((a.beam_angle(last) - rounded_f64.beam_angle(last)).abs() < 5e-5);
+        }
+        assert_eq!(round_significant_bits(0.0, 16), 0.0);
+        assert_eq!(round_significant_bits(-0.75, 16), -0.75);
+        assert!(round_significant_bits(f64::NAN, 16).is_nan());
     }
 
     #[test]

@@ -10,4 +10,5 @@ mod common;
 mod localizer;
 mod map_server;
 mod rosbag;
+mod same_source;
 mod triangles;
