@@ -13,10 +13,21 @@ use std::hint::black_box;
 /// Map sizes of the sweep: copies of the Intel map side by side.
 const COPIES: [usize; 3] = [1, 2, 4];
 
+/// Indexing is parallel over viewpoints and runs once per map, so it gets both cores, as the CLI
+/// gives it by default (and the 4x build, ten times over, stays within a minute or two); queries
+/// stay on one thread.
+const INDEX_THREADS: usize = 2;
+
 fn query(c: &mut Criterion) {
     let intel = common::intel_map();
     let queries = common::every(&common::intel_queries(), common::SLOW_QUERY_STEP);
     let config = LocalizerConfig::default();
+    let index_pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(INDEX_THREADS)
+        .build()
+        .expect("a thread pool for indexing");
+    let build =
+        |grid| index_pool.install(|| MapIndex::build(grid, &config).expect("default config"));
     let maps: Vec<_> = COPIES
         .iter()
         .map(|&copies| (format!("{copies}x"), common::tiled(&intel, copies)))
@@ -26,7 +37,7 @@ fn query(c: &mut Criterion) {
     group.sampling_mode(SamplingMode::Flat);
     for (size, grid) in &maps {
         group.bench_function(BenchmarkId::from_parameter(size), |b| {
-            b.iter(|| MapIndex::build(black_box(grid), &config).expect("default config"))
+            b.iter(|| build(black_box(grid)))
         });
     }
     group.finish();
@@ -35,10 +46,10 @@ fn query(c: &mut Criterion) {
     group.sampling_mode(SamplingMode::Flat);
     group.throughput(Throughput::Elements(queries.len() as u64));
     for (size, grid) in &maps {
-        let index = MapIndex::build(grid, &config).expect("default config");
+        let index = build(grid);
         report_answers(size, &index, &queries);
-        // Branch and bound alone only on the Intel map: on the tiled maps every answer is ambiguous,
-        // so `auto` always falls back and its growth already shows the search's.
+        // Branch and bound alone only on the Intel map: on the tiled maps nothing can be localized
+        // (the building repeats), so `auto` always falls back and its growth shows the search's.
         let methods: &[(&str, Method)] = if size == "1x" {
             &[
                 ("cif", Method::Cif),
@@ -62,7 +73,7 @@ fn query(c: &mut Criterion) {
 }
 
 /// What the timed queries answer on this map (on stderr, beside criterion's output): the tiled
-/// maps repeat the building, so there the answers should be ambiguous and `auto` should fall back.
+/// maps repeat the building, so there no answer should be `localized` and `auto` should fall back.
 fn report_answers(size: &str, index: &MapIndex, queries: &[Scan]) {
     for method in [Method::Cif, Method::Auto] {
         let answers: Vec<_> = queries.iter().map(|s| index.localize(s, method)).collect();

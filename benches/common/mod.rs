@@ -15,7 +15,7 @@ pub const MAP: &str = "maps/intel.yaml";
 pub const QUERIES: &str = "scans/intel-queries.clf";
 
 /// The end-to-end and branch-and-bound benches localize every this-many-th query (0, 16, 32): a
-/// query that falls back costs about 0.4 s on the Intel map and four times that on the 4x map, and
+/// query that falls back costs about 0.4 s on the Intel map and several times that on the 4x map, and
 /// criterion takes at least ten samples.
 pub const SLOW_QUERY_STEP: usize = 16;
 
