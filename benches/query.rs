@@ -14,8 +14,8 @@ use std::hint::black_box;
 const COPIES: [usize; 3] = [1, 2, 4];
 
 /// Indexing is parallel over viewpoints and runs once per map, so it gets both cores, as the CLI
-/// gives it by default (and the 4x build, ten times over, stays within a minute or two); queries
-/// stay on one thread.
+/// gives it by default (the 4x build, eleven times over, then takes about two minutes instead of
+/// three); queries stay on one thread.
 const INDEX_THREADS: usize = 2;
 
 fn query(c: &mut Criterion) {
