@@ -37,6 +37,7 @@ pub mod io;
 pub mod keypoints;
 pub mod localizer;
 pub mod map;
+pub mod mcl;
 pub mod resample;
 pub mod scan;
 pub mod triangles;

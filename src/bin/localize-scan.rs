@@ -9,6 +9,7 @@ use cifloc::geometry::heading;
 use cifloc::io::{self, map_server, ScanRecord, ScanSourceKind};
 use cifloc::localizer::{Localization, LocalizerConfig, MapIndex, Method as LocalizeMethod};
 use cifloc::map::OccupancyGrid;
+use cifloc::mcl::{Mcl, MclConfig, MclMap, MclStatus, OdometryTrack};
 use cifloc::verify::Status;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -40,6 +41,46 @@ enum Command {
     /// Run the protocol of EVAL.md: on corrected logs (map from the first half, queries from the second)
     /// or on a case (map, queries, reference CSV), and print the figures per building.
     Eval(EvalArgs),
+    /// EVAL.md "Comparing with MCL": Monte Carlo Localization (single scan, time to fix) against the
+    /// one-scan localizer on the same queries of corrected logs or cases, in one run.
+    MclCompare(MclCompareArgs),
+}
+
+#[derive(Args, Debug)]
+struct MclCompareArgs {
+    /// Corrected CARMEN logs (map from the first half, queries from the second, as `eval`).
+    #[arg(long, value_name = "CORRECTED_LOG")]
+    log: Vec<PathBuf>,
+    /// Every `*-corrected.log.gz` in this folder, in name order.
+    #[arg(long, value_name = "DIR")]
+    all: Option<PathBuf>,
+    /// Case directories (map.yaml, queries, gt.csv), as `eval --case`.
+    #[arg(long, value_name = "DIR")]
+    case: Vec<PathBuf>,
+    /// Time-to-fix runs per building, their starts spread over the queries.
+    #[arg(long, default_value_t = 10)]
+    starts: usize,
+    /// Scans one time-to-fix run may take before it counts as "no fix".
+    #[arg(long, default_value_t = 300)]
+    max_scans: usize,
+    /// Single-scan part (MCL and the localizer): every N-th localizable query.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    every: u64,
+    /// Seed of the filters.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Worker threads; 1 for the published time figures.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// MCL settings (TOML, fields of `MclConfig`; unset keys keep their defaults).
+    #[arg(long, value_name = "FILE.toml")]
+    mcl_config: Option<PathBuf>,
+    /// Localizer settings (TOML), as for the main command.
+    #[arg(long, value_name = "FILE.toml")]
+    config: Option<PathBuf>,
+    /// Write the whole comparison (every run and answer) as mcl_compare.json here.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -110,9 +151,24 @@ struct LocalizeArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// Which localizer: the layered default, the CIF fast path alone, or branch and bound alone.
-    #[arg(long, value_enum, default_value_t = Method::Auto)]
-    method: Method,
+    /// Which localizer: the layered default, the CIF fast path alone, branch and bound alone, or the
+    /// Monte Carlo Localization baseline (a particle filter over the scans in order, with odometry).
+    #[arg(long, value_enum, default_value_t = LocalizeChoice::Auto)]
+    method: LocalizeChoice,
+    /// `--method mcl`: where odometry comes from. `auto`: the bag's Odometry topic or the log's ODOM
+    /// lines (stamped > 0, interpolated at the scan stamps) when there are any, else the odometry
+    /// fields of the scan lines (CARMEN FLASER `odom_x odom_y odom_theta`).
+    #[arg(long, value_enum, default_value_t = OdometrySource::Auto)]
+    odometry: OdometrySource,
+    /// `--method mcl`: the nav_msgs/msg/Odometry topic of a bag (default: the only one).
+    #[arg(long)]
+    odom_topic: Option<String>,
+    /// `--method mcl`: filter settings (TOML, fields of `MclConfig`).
+    #[arg(long, value_name = "FILE.toml")]
+    mcl_config: Option<PathBuf>,
+    /// `--method mcl`: seed of the filter (the same seed repeats a run exactly).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
     /// Localizer settings (TOML, sections per stage as in `LocalizerConfig`; unset keys keep their
     /// defaults).
     #[arg(long, value_name = "FILE.toml")]
@@ -123,6 +179,25 @@ struct LocalizeArgs {
 enum Format {
     Text,
     Jsonl,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum LocalizeChoice {
+    Auto,
+    Cif,
+    Bnb,
+    Mcl,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum OdometrySource {
+    Auto,
+    /// The bag's Odometry topic or the log's ODOM lines.
+    Records,
+    /// The odometry fields of the scan lines (CARMEN logs).
+    ScanFields,
+    /// No odometry: every scan is taken as no motion.
+    None,
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
@@ -168,6 +243,7 @@ fn main() -> ExitCode {
         Some(Command::Info(args)) => run_info(&args),
         Some(Command::Convert(args)) => run_convert(&args),
         Some(Command::Eval(args)) => run_eval(&args),
+        Some(Command::MclCompare(args)) => run_mcl_compare(&args),
         None => run_localize(&cli.localize),
     };
     match outcome {
@@ -828,6 +904,12 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
         scans_path.display(),
         queries.len()
     );
+    let method = match args.method {
+        LocalizeChoice::Auto => LocalizeMethod::Auto,
+        LocalizeChoice::Cif => LocalizeMethod::Cif,
+        LocalizeChoice::Bnb => LocalizeMethod::Bnb,
+        LocalizeChoice::Mcl => return run_mcl_sequence(args, &map.grid, scans_path, queries),
+    };
     let started = Instant::now();
     let index =
         MapIndex::build(&map.grid, &LocalizerConfig::default()).context("indexing the map")?;
@@ -843,11 +925,6 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
         s.map_triangles,
         s.map_points
     );
-    let method = match args.method {
-        Method::Auto => LocalizeMethod::Auto,
-        Method::Cif => LocalizeMethod::Cif,
-        Method::Bnb => LocalizeMethod::Bnb,
-    };
     // Scans are independent: localize them in parallel, print in input order.
     use rayon::prelude::*;
     let answers: Vec<Localization> = queries
@@ -935,4 +1012,245 @@ fn json_line(query: &ScanRecord, a: &Localization) -> serde_json::Value {
         "covariance": a.covariance.map(|c| [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]]),
         "stats": a.stats,
     })
+}
+
+/// The MCL settings: defaults, overridden by a TOML file when given.
+fn load_mcl_config(path: Option<&Path>) -> Result<MclConfig> {
+    let Some(path) = path else {
+        return Ok(MclConfig::default());
+    };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let config: MclConfig = toml::from_str(&text)
+        .with_context(|| format!("{}: not a valid MCL configuration", path.display()))?;
+    Ok(config)
+}
+
+/// Sets `odom_pose` of every query from the chosen source; returns a description for stderr.
+fn attach_query_odometry(
+    queries: &mut [ScanRecord],
+    scans_path: &Path,
+    source: OdometrySource,
+    odom_topic: Option<&str>,
+) -> Result<String> {
+    let from_records = |queries: &mut [ScanRecord]| -> Result<Option<String>> {
+        let is_bag = io::scan_source_kind(scans_path) == ScanSourceKind::RosBag;
+        let records = match io::read_odometry(scans_path, odom_topic) {
+            Ok(records) => records,
+            // A bag without any Odometry topic has no records to offer; `auto` then moves on.
+            Err(_) if is_bag && odom_topic.is_none() && source == OdometrySource::Auto => {
+                return Ok(None)
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let track = OdometryTrack::new(records);
+        if track.is_empty() {
+            return Ok(None);
+        }
+        let attached = cifloc::eval::mcl_compare::attach_odometry(queries, &track);
+        Ok(Some(format!(
+            "{} odometry readings, matched to {attached} of {} scans by stamp",
+            track.len(),
+            queries.len()
+        )))
+    };
+    match source {
+        OdometrySource::None => {
+            queries.iter_mut().for_each(|q| q.odom_pose = None);
+            Ok("no odometry".into())
+        }
+        OdometrySource::ScanFields => Ok(format!(
+            "odometry from the scan lines: {} of {} scans carry it",
+            queries.iter().filter(|q| q.odom_pose.is_some()).count(),
+            queries.len()
+        )),
+        OdometrySource::Records => from_records(queries)?
+            .with_context(|| format!("{}: no odometry readings stamped > 0", scans_path.display())),
+        OdometrySource::Auto => match from_records(queries)? {
+            Some(text) => Ok(text),
+            None => Ok(format!(
+                "odometry from the scan lines: {} of {} scans carry it",
+                queries.iter().filter(|q| q.odom_pose.is_some()).count(),
+                queries.len()
+            )),
+        },
+    }
+}
+
+/// `--method mcl`: one particle filter over the scans in order, one EVAL.md line per scan.
+fn run_mcl_sequence(
+    args: &LocalizeArgs,
+    grid: &OccupancyGrid,
+    scans_path: &Path,
+    mut queries: Vec<ScanRecord>,
+) -> Result<()> {
+    let config = load_mcl_config(args.mcl_config.as_deref())?;
+    let odometry = attach_query_odometry(
+        &mut queries,
+        scans_path,
+        args.odometry,
+        args.odom_topic.as_deref(),
+    )?;
+    eprintln!("mcl: {odometry}");
+    let started = Instant::now();
+    let map = MclMap::new(grid, &config).context("preparing the map for MCL")?;
+    eprintln!(
+        "mcl: likelihood field and {} free cells in {:.0} ms; {} particles, seed {}",
+        map.free_cell_count(),
+        started.elapsed().as_secs_f64() * 1e3,
+        config.particles,
+        args.seed
+    );
+    let mut mcl = Mcl::new(&map, args.seed);
+    let mut out = std::io::stdout().lock();
+    use std::io::Write as _;
+    if args.format == Format::Text {
+        writeln!(
+            out,
+            "{:>6} {:>14} {:<10} {:>9} {:>9} {:>8} {:>6} {:>9} {:>8}",
+            "index", "stamp", "status", "x", "y", "theta", "score", "particles", "time_ms"
+        )?;
+    }
+    let mut previous_odom: Option<cifloc::Pose2> = None;
+    let mut localized = 0usize;
+    for q in &queries {
+        let motion = match (previous_odom, q.odom_pose) {
+            (Some(prev), Some(now)) => Some(prev.inverse() * now),
+            _ => None,
+        };
+        previous_odom = q.odom_pose;
+        let update = mcl.update(motion, &q.scan);
+        let e = mcl.estimate();
+        localized += (e.status == MclStatus::Localized) as usize;
+        let p = &e.map_from_laser;
+        match args.format {
+            Format::Jsonl => writeln!(
+                out,
+                "{}",
+                serde_json::json!({
+                    "index": q.index,
+                    "stamp": q.scan.stamp_s,
+                    "status": e.status.as_str(),
+                    "x": p.translation.x,
+                    "y": p.translation.y,
+                    "theta": heading(p),
+                    "score": e.cluster_weight,
+                    "time_ms": update.elapsed_ms,
+                    "method": "mcl",
+                    "mcl": {"update": update, "estimate": e},
+                })
+            )?,
+            Format::Text => writeln!(
+                out,
+                "{:>6} {:>14.3} {:<10} {:>9.3} {:>9.3} {:>8.4} {:>6.3} {:>9} {:>8.1}",
+                q.index,
+                q.scan.stamp_s,
+                e.status.as_str(),
+                p.translation.x,
+                p.translation.y,
+                heading(p),
+                e.cluster_weight,
+                update.particles,
+                update.elapsed_ms
+            )?,
+        }
+    }
+    eprintln!(
+        "{} scans: {localized} with status localized, the rest converging",
+        queries.len()
+    );
+    Ok(())
+}
+
+/// The corrected logs of a folder, in name order.
+fn corrected_logs_in(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot list the folder", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.to_string_lossy().ends_with("-corrected.log.gz"))
+        .collect();
+    if found.is_empty() {
+        bail!("{}: no *-corrected.log.gz in this folder", dir.display());
+    }
+    found.sort();
+    Ok(found)
+}
+
+fn run_mcl_compare(args: &MclCompareArgs) -> Result<()> {
+    use cifloc::eval::mcl_compare::{self, CompareConfig};
+    let mut logs = args.log.clone();
+    if let Some(dir) = &args.all {
+        logs.extend(corrected_logs_in(dir)?);
+    }
+    if logs.is_empty() && args.case.is_empty() {
+        bail!("give --log CORRECTED_LOG, --all DIR or --case DIR (several allowed)");
+    }
+    set_threads(args.threads)?;
+    let localizer_config = load_config(args.config.as_deref())?;
+    let mcl_config = load_mcl_config(args.mcl_config.as_deref())?;
+    let compare_config = CompareConfig {
+        starts: args.starts,
+        max_scans_per_start: args.max_scans,
+        every: args.every as usize,
+        seed: args.seed,
+        ..CompareConfig::default()
+    };
+    // Each case with the file its odometry comes from: a log's raw ODOM lines (its FLASER odometry
+    // fields hold the corrected poses), or a case's query file.
+    let mut sources: Vec<(PathBuf, PathBuf, bool)> = Vec::new();
+    for log in &logs {
+        sources.push((log.clone(), log.clone(), true));
+    }
+    for dir in &args.case {
+        let queries = if dir.join("queries.clf").exists() {
+            dir.join("queries.clf")
+        } else {
+            dir.join("queries_ros2")
+        };
+        sources.push((dir.clone(), queries, false));
+    }
+    let mut comparisons = Vec::new();
+    for (source, odometry_path, is_log) in &sources {
+        let started = Instant::now();
+        let mut case = if *is_log {
+            eval_case_from_log(source)?
+        } else {
+            eval_case_from_dir(source)?
+        };
+        let track = OdometryTrack::new(io::read_odometry(odometry_path, None)?);
+        let attached = mcl_compare::attach_odometry(&mut case.queries, &track);
+        let index = MapIndex::build(&case.grid, &localizer_config)?;
+        let map = MclMap::new(&case.grid, &mcl_config).context("preparing the map for MCL")?;
+        let prepared_s = started.elapsed().as_secs_f64();
+        let comparison = mcl_compare::compare(
+            &case.name,
+            &map,
+            &index,
+            &case.queries,
+            &case.references,
+            &compare_config,
+        );
+        eprintln!(
+            "{}: odometry for {attached} of {} queries; map, index and likelihood field {prepared_s:.1} s; comparison {:.1} s",
+            case.name,
+            case.queries.len(),
+            comparison.wall_s
+        );
+        comparisons.push(comparison);
+    }
+    print!("{}", mcl_compare::markdown_table(&comparisons));
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        let json = serde_json::json!({
+            "mcl_config": mcl_config,
+            "compare_config": compare_config,
+            "buildings": comparisons,
+            "total": mcl_compare::pooled(&comparisons),
+        });
+        std::fs::write(
+            out.join("mcl_compare.json"),
+            serde_json::to_string_pretty(&json)?,
+        )?;
+    }
+    Ok(())
 }

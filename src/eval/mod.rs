@@ -3,6 +3,8 @@
 //! A localizable query is **correct** when the status is `localized` and the pose is within 0.30 m and
 //! 3.0 degrees of the reference, **wrong** when `localized` but farther, **abstained** otherwise.
 
+pub mod mcl_compare;
+
 use crate::error::{ReadError, ReadErrorKind};
 use crate::geometry::{pose2, pose_error, Pose2};
 use serde::Serialize;

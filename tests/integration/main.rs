@@ -9,5 +9,6 @@ mod cli;
 mod common;
 mod localizer;
 mod map_server;
+mod mcl;
 mod rosbag;
 mod triangles;
