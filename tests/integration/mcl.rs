@@ -216,3 +216,158 @@ fn started_uniformly_it_converges_to_the_reference() {
         "no fix within 35 scans: {run:?}"
     );
 }
+
+#[test]
+fn kld_sampling_shrinks_a_gathered_cloud_within_its_bounds() {
+    let case = intel();
+    let mut settings = MclConfig::default();
+    settings.kld.enabled = true;
+    settings.kld.min_particles = 300;
+    settings.kld.max_particles = 5000;
+    let map = MclMap::new(&case.grid, &settings).unwrap();
+    // A cloud 0.1 m / 0.05 rad around the truth covers a few bins: far fewer particles suffice.
+    let start = 100;
+    let mut mcl = Mcl::new_at(&map, 2, &case.references[start], 0.1, 0.05);
+    let mut resampled_counts = Vec::new();
+    for k in start..start + 10 {
+        let step = if k == start {
+            None
+        } else {
+            motion(&case.queries, k)
+        };
+        let update = mcl.update(step, &case.queries[k].scan);
+        if update.resampled {
+            resampled_counts.push(update.particles);
+        }
+        let sum: f64 = mcl.weights().iter().sum();
+        assert!((sum - 1.0).abs() < 1e-9);
+    }
+    assert!(
+        resampled_counts.first().is_some_and(|&n| n < 2000)
+            && resampled_counts.iter().all(|&n| (300..=5000).contains(&n)),
+        "{resampled_counts:?}"
+    );
+    // A uniform cloud fills thousands of bins: the bound asks for more than the cap.
+    let mut uniform = Mcl::new(&map, 2);
+    let mut first = None;
+    for k in 0..10 {
+        let update = uniform.update(motion(&case.queries, k), &case.queries[k].scan);
+        if update.resampled && first.is_none() {
+            first = Some(update.particles);
+        }
+    }
+    assert_eq!(first, Some(5000));
+}
+
+fn run(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_localize-scan"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("the binary runs")
+}
+
+#[test]
+fn method_mcl_follows_the_case_bag_with_its_odometry_topic() {
+    // The case's map frame is moved by a rigid transform: the filter must work in it, not the log's.
+    let case = shared_data().join("cases/intel");
+    let out = run(&[
+        "--map",
+        case.join("map.yaml").to_str().unwrap(),
+        "--scans",
+        case.join("queries_ros2").to_str().unwrap(),
+        "--method",
+        "mcl",
+        "--format",
+        "jsonl",
+        "--limit",
+        "20",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 20);
+    let references = cifloc::eval::read_reference_csv(&case.join("gt.csv")).unwrap();
+    for (k, line) in lines.iter().enumerate() {
+        assert_eq!(line["index"].as_u64(), Some(k as u64));
+        for field in ["stamp", "x", "y", "theta", "score", "time_ms"] {
+            assert!(line[field].is_number(), "{field} in {line}");
+        }
+        assert!(line["status"] == "converging" || line["status"] == "localized");
+    }
+    // After 15 scans of driving, the estimate sits on the reference.
+    for line in &lines[15..] {
+        let k = line["index"].as_u64().unwrap() as usize;
+        let estimate = pose2(
+            line["x"].as_f64().unwrap(),
+            line["y"].as_f64().unwrap(),
+            line["theta"].as_f64().unwrap(),
+        );
+        let (dt, dr) = pose_error(&estimate, &references[k].map_from_laser);
+        assert!(
+            dt < 0.3 && dr.to_degrees() < 3.0,
+            "query {k}: {dt} m, {} deg",
+            dr.to_degrees()
+        );
+    }
+}
+
+#[test]
+fn mcl_compare_on_a_case_writes_its_table_and_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = run(&[
+        "mcl-compare",
+        "--case",
+        shared_data().join("cases/intel").to_str().unwrap(),
+        "--starts",
+        "2",
+        "--max-scans",
+        "15",
+        "--every",
+        "100",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table
+            .lines()
+            .any(|l| l.starts_with("| case intel | 5000 |")),
+        "{table}"
+    );
+    let json: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("mcl_compare.json")).unwrap(),
+    )
+    .unwrap();
+    let building = &json["buildings"][0];
+    let runs = building["time_to_fix"]["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    assert!(runs.iter().all(|r| r["scans_run"].as_u64().unwrap() <= 15));
+    // The single-scan part ran both methods on the same queries.
+    let mcl: Vec<u64> = building["single_scan"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["index"].as_u64().unwrap())
+        .collect();
+    let localizer: Vec<u64> = building["localizer"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["index"].as_u64().unwrap())
+        .collect();
+    assert!(!mcl.is_empty());
+    assert_eq!(mcl, localizer);
+    assert_eq!(building["queries_with_odometry"], building["queries"]);
+}
