@@ -21,7 +21,8 @@
 //! refinement) -> [`verify`] (scores and the decision); [`bnb`] is the exhaustive fallback producing
 //! candidates for the same ICP and verification; [`localizer`] builds the map side once
 //! ([`localizer::MapIndex::build`]) and layers the paths per scan; [`eval`] scores answers as
-//! `../shared/EVAL.md` says.
+//! `../shared/EVAL.md` says. [`mcl`] is the Monte Carlo Localization baseline the paper's claim is
+//! measured against, and [`eval::mcl_compare`] runs the comparison of EVAL.md.
 #![warn(missing_docs)]
 // Units are written in brackets, `[m]`, `[rad]`, which rustdoc would otherwise read as links.
 #![allow(rustdoc::broken_intra_doc_links)]

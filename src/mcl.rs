@@ -269,6 +269,8 @@ pub struct MclMap {
     height: usize,
     resolution_m: f64,
     grid_from_map: Pose2,
+    /// Heading of `grid_from_map` [rad].
+    grid_yaw_rad: f64,
     /// Map-frame bounding box of the grid [m]: (min x, min y, max x, max y).
     extent_m: (f64, f64, f64, f64),
     /// Hit term `exp(-d^2 / (2 sigma_hit^2))` per cell, d capped at `likelihood_max_dist_m` (PR Table
@@ -323,6 +325,7 @@ impl MclMap {
             height: grid.height(),
             resolution_m: grid.resolution_m(),
             grid_from_map: grid.map_from_grid().inverse(),
+            grid_yaw_rad: heading(&grid.map_from_grid().inverse()),
             hit_likelihood,
             far_hit_likelihood: hit(max_d),
             free_cells,
@@ -367,21 +370,16 @@ impl MclMap {
         let (gc, gs) = (g.rotation.cos_angle(), g.rotation.sin_angle());
         let gx = gc * particle.x - gs * particle.y + g.translation.x;
         let gy = gs * particle.x + gc * particle.y + g.translation.y;
-        let (c, s) = {
-            let t = particle.theta + g.rotation.angle();
-            (t.cos(), t.sin())
-        };
+        let (s, c) = (particle.theta + self.grid_yaw_rad).sin_cos();
         let inv_res = 1.0 / self.resolution_m;
+        let (w, h) = (self.width as f64, self.height as f64);
         let z_hit = self.config.z_hit;
-        let (mut cubic_sum, mut log_product) = (1.0, 0.0);
-        for e in endpoints {
-            let col = ((gx + c * e.x - s * e.y) * inv_res).floor();
-            let row = ((gy + s * e.x + c * e.y) * inv_res).floor();
-            let hit = if col >= 0.0
-                && row >= 0.0
-                && col < self.width as f64
-                && row < self.height as f64
-            {
+        let (mut cubic_sum, mut log_product, mut product) = (1.0, 0.0, 1.0);
+        for (k, e) in endpoints.iter().enumerate() {
+            let col = (gx + c * e.x - s * e.y) * inv_res;
+            let row = (gy + s * e.x + c * e.y) * inv_res;
+            // Truncation is floor for the non-negative coordinates inside the grid.
+            let hit = if col >= 0.0 && row >= 0.0 && col < w && row < h {
                 self.hit_likelihood[row as usize * self.width + col as usize]
             } else {
                 self.far_hit_likelihood
@@ -389,12 +387,19 @@ impl MclMap {
             let pz = z_hit * hit as f64 + rand_term;
             match self.config.beam_model {
                 BeamModel::CubicSum => cubic_sum += pz * pz * pz,
-                BeamModel::Product => log_product += pz.max(f64::MIN_POSITIVE).ln(),
+                BeamModel::Product => {
+                    // One logarithm per 16 beams: a product of 16 factors >= 1e-19 cannot underflow.
+                    product *= pz.max(1e-19);
+                    if k % 16 == 15 {
+                        log_product += product.ln();
+                        product = 1.0;
+                    }
+                }
             }
         }
         match self.config.beam_model {
             BeamModel::CubicSum => cubic_sum.ln(),
-            BeamModel::Product => log_product,
+            BeamModel::Product => log_product + product.ln(),
         }
     }
 }
