@@ -88,7 +88,10 @@ pub enum BeamModel {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MclConfig {
-    /// Particles of the global initialization (EVAL.md and the paper: 5000).
+    /// Particles of the global initialization (EVAL.md and the paper: 5000). Too few for these
+    /// buildings: from 10 uniform starts (300 scans each) 5000 fixed 5 of 10 runs on Intel and 4 of
+    /// 10 on ACES, 20000 fixed 7 and 7; the runs that fail lock onto a wrong place within 10-40
+    /// scans, having lost every particle near the truth.
     pub particles: usize,
     /// Rotation noise from rotation (PR alpha1, AMCL `odom_alpha1`) [rad^2/rad^2].
     pub alpha1: f64,

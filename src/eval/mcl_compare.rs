@@ -17,7 +17,9 @@
 //! - **One-scan localizer**: [`MapIndex::localize`] with [`Method::Auto`] on the same single-scan
 //!   queries, one after the other, its own `total_ms` per query.
 //!
-//! The ratio is MCL's median seconds to fix over the localizer's median time per query.
+//! The ratio is MCL's median computation time to fix over the localizer's median time per query.
+//! The computation is not the whole cost of MCL: it also needs the robot to drive those scans, so
+//! the log time from the start scan to the fix (`log_seconds_to_fix`) is reported beside it.
 
 use crate::eval::{classify, quantile, summarize, Outcome, Reference, Scored, Summary};
 use crate::io::ScanRecord;
@@ -62,8 +64,10 @@ pub struct FixRun {
     pub start: usize,
     /// Scans fed up to and including the first scan of the confirmed streak; `None`: no fix.
     pub scans_to_fix: Option<usize>,
-    /// The filter's wall time over those scans [s].
+    /// The filter's wall time (computation) over those scans [s].
     pub seconds_to_fix: Option<f64>,
+    /// Log time from the start scan to the first scan of the streak [s]: how long the robot drove.
+    pub log_seconds_to_fix: Option<f64>,
     /// Scans fed in all (the run stops at the fix or at the cap).
     pub scans_run: usize,
     /// Scans fed until the status first turned `localized`.
@@ -85,8 +89,10 @@ pub struct TimeToFix {
     pub fixed_pct: f64,
     /// Median scans to fix over the fixed runs.
     pub median_scans: Option<f64>,
-    /// Median seconds to fix over the fixed runs [s].
+    /// Median computation seconds to fix over the fixed runs [s].
     pub median_seconds: Option<f64>,
+    /// Median log (driving) seconds to fix over the fixed runs [s].
+    pub median_log_seconds: Option<f64>,
     /// Share of runs whose status turned `localized` on a wrong estimate [%].
     pub wrong_convergence_pct: f64,
 }
@@ -153,7 +159,7 @@ pub struct Comparison {
     pub localizer_summary: Summary,
     /// Time to fix.
     pub time_to_fix: TimeToFix,
-    /// MCL median seconds to fix / localizer median seconds per query.
+    /// MCL median computation seconds to fix / localizer median seconds per query.
     pub time_ratio: Option<f64>,
     /// Wall time of the whole comparison for this building [s].
     pub wall_s: f64,
@@ -294,11 +300,13 @@ fn summarize_runs(runs: Vec<FixRun>) -> TimeToFix {
         .filter_map(|r| r.scans_to_fix.map(|s| s as f64))
         .collect();
     let seconds: Vec<f64> = fixed.iter().filter_map(|r| r.seconds_to_fix).collect();
+    let log_seconds: Vec<f64> = fixed.iter().filter_map(|r| r.log_seconds_to_fix).collect();
     let share = |k: usize| 100.0 * k as f64 / runs.len().max(1) as f64;
     TimeToFix {
         fixed_pct: share(fixed.len()),
         median_scans: quantile(&scans, 0.5),
         median_seconds: quantile(&seconds, 0.5),
+        median_log_seconds: quantile(&log_seconds, 0.5),
         wrong_convergence_pct: share(
             runs.iter()
                 .filter(|r| r.localized_correct == Some(false))
@@ -325,6 +333,7 @@ fn fix_run(
         start,
         scans_to_fix: None,
         seconds_to_fix: None,
+        log_seconds_to_fix: None,
         scans_run: 0,
         scans_to_localized: None,
         localized_correct: None,
@@ -363,6 +372,9 @@ fn fix_run(
                 let (scans, seconds) = streak.unwrap_or((run.scans_run, elapsed_s));
                 run.scans_to_fix = Some(scans);
                 run.seconds_to_fix = Some(seconds);
+                let first = start + scans - 1;
+                run.log_seconds_to_fix =
+                    Some(queries[first].scan.stamp_s - queries[start].scan.stamp_s);
                 break;
             }
         } else {
@@ -379,7 +391,7 @@ pub fn markdown_table(comparisons: &[Comparison]) -> String {
     let fmt =
         |v: Option<f64>, digits: usize| v.map_or("-".to_string(), |v| format!("{v:.digits$}"));
     let mut out = String::from(
-        "| building | MCL particles | MCL single-scan correct % (estimate within tol. %) | MCL fixed (runs) | median scans to fix | median s to fix | MCL wrong convergence % | MCL median update ms | localizer correct % | localizer median ms | ratio s to fix / localizer s |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| building | MCL particles | MCL single-scan correct % (estimate within tol. %) | MCL fixed (runs) | median scans to fix | median s to fix (computation) | median s to fix (log time) | MCL wrong convergence % | MCL median update ms | localizer correct % | localizer median ms | ratio MCL computation to fix / localizer per query |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     let row = |name: &str,
                particles: String,
@@ -390,13 +402,14 @@ pub fn markdown_table(comparisons: &[Comparison]) -> String {
                ratio: Option<f64>| {
         let updates: Vec<f64> = fix.runs.iter().filter_map(|r| r.median_update_ms).collect();
         format!(
-            "| {name} | {particles} | {:.1} ({:.1}) | {:.0} % ({}) | {} | {} | {:.0} | {} | {:.1} | {} | {} |\n",
+            "| {name} | {particles} | {:.1} ({:.1}) | {:.0} % ({}) | {} | {} | {} | {:.0} | {} | {:.1} | {} | {} |\n",
             single.correct_pct,
             estimate_pct,
             fix.fixed_pct,
             fix.runs.len(),
             fmt(fix.median_scans, 0),
-            fmt(fix.median_seconds, 2),
+            fmt(fix.median_seconds, 3),
+            fmt(fix.median_log_seconds, 1),
             fix.wrong_convergence_pct,
             fmt(quantile(&updates, 0.5), 1),
             localizer.correct_pct,
