@@ -1092,6 +1092,7 @@ fn run_mcl_sequence(
         args.odom_topic.as_deref(),
     )?;
     eprintln!("mcl: {odometry}");
+    warn_on_coarse_stamps(&scans_path.display().to_string(), &queries);
     let started = Instant::now();
     let map = MclMap::new(grid, &config).context("preparing the map for MCL")?;
     eprintln!(
@@ -1219,6 +1220,7 @@ fn run_mcl_compare(args: &MclCompareArgs) -> Result<()> {
         };
         let track = OdometryTrack::new(io::read_odometry(odometry_path, None)?);
         let attached = mcl_compare::attach_odometry(&mut case.queries, &track);
+        warn_on_coarse_stamps(&case.name, &case.queries);
         let index = MapIndex::build(&case.grid, &localizer_config)?;
         let map = MclMap::new(&case.grid, &mcl_config).context("preparing the map for MCL")?;
         let prepared_s = started.elapsed().as_secs_f64();
@@ -1253,4 +1255,20 @@ fn run_mcl_compare(args: &MclCompareArgs) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// Warns when the scans' stamps cannot place odometry: some logs print stamps with 6 significant
+/// digits (`1.13486e+09`, csail and infinite-corridor), so many scans share one stamp and the
+/// odometry matched by time does not move between them.
+fn warn_on_coarse_stamps(name: &str, queries: &[ScanRecord]) {
+    let repeated = queries
+        .windows(2)
+        .filter(|w| w[1].scan.stamp_s == w[0].scan.stamp_s)
+        .count();
+    if repeated * 10 > queries.len() {
+        eprintln!(
+            "{name}: warning: {repeated} of {} scans repeat the previous scan's stamp; odometry matched by time cannot move between them (MCL then sees no motion)",
+            queries.len()
+        );
+    }
 }
