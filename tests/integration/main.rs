@@ -9,6 +9,7 @@ mod cli;
 mod common;
 mod localizer;
 mod map_server;
+mod mcl;
 mod rosbag;
 mod same_source;
 mod triangles;
