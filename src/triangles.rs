@@ -223,6 +223,112 @@ struct MapPair {
     relative_rad: [f32; 2],
 }
 
+/// The pairs bucketed by distance and by both relative directions: a scan pair looks up only the
+/// buckets its tolerances reach, not every pair of similar length (a distance window alone held
+/// ~3000 map pairs per scan pair on Intel, nearly all rejected by the direction check).
+#[derive(Debug, Clone)]
+struct PairIndex {
+    /// Sorted by bucket, then by ends.
+    pairs: Vec<MapPair>,
+    /// `starts[b]..starts[b + 1]` are the pairs of bucket `b` (compressed sparse rows).
+    starts: Vec<u32>,
+    /// Distance cells of `side_tolerance_m` from `first_cell` on.
+    first_cell: i32,
+    cells: usize,
+    distance_cell_m: f64,
+    /// Direction bins over the circle, each at least `direction_tolerance_rad` wide.
+    bins: usize,
+}
+
+impl PairIndex {
+    fn new(mut pairs: Vec<MapPair>, distance_cell_m: f64, direction_tolerance_rad: f64) -> Self {
+        let bins = ((2.0 * PI / direction_tolerance_rad).floor() as usize).clamp(1, 64);
+        let cell_of = |p: &MapPair| quantise(p.distance_m as f64, distance_cell_m);
+        let first_cell = pairs.iter().map(cell_of).min().unwrap_or(0);
+        let last_cell = pairs.iter().map(cell_of).max().unwrap_or(0);
+        let cells = (last_cell - first_cell + 1).max(1) as usize;
+        let mut index = Self {
+            pairs: Vec::new(),
+            starts: Vec::new(),
+            first_cell,
+            cells,
+            distance_cell_m,
+            bins,
+        };
+        let key = |p: &MapPair| {
+            let cell = (cell_of(p) - first_cell) as usize;
+            index.bucket(
+                cell,
+                index.bin(p.relative_rad[0] as f64),
+                index.bin(p.relative_rad[1] as f64),
+            )
+        };
+        pairs.sort_by(|a, b| key(a).cmp(&key(b)).then(a.ends.cmp(&b.ends)));
+        let buckets = cells * bins * bins;
+        let mut starts = vec![0u32; buckets + 1];
+        for p in &pairs {
+            starts[key(p) + 1] += 1;
+        }
+        for b in 0..buckets {
+            starts[b + 1] += starts[b];
+        }
+        pairs.shrink_to_fit();
+        index.pairs = pairs;
+        index.starts = starts;
+        index
+    }
+
+    fn bucket(&self, cell: usize, bin_a: usize, bin_b: usize) -> usize {
+        (cell * self.bins + bin_a) * self.bins + bin_b
+    }
+
+    /// The direction bin of an angle [rad]; the same formula serves storing and searching.
+    fn bin(&self, angle: f64) -> usize {
+        let width = 2.0 * PI / self.bins as f64;
+        (((angle + PI) / width).floor() as i64).rem_euclid(self.bins as i64) as usize
+    }
+
+    /// The bins an angle within `tolerance` of `angle` can fall in (a hair wider for rounding).
+    fn bins_near(&self, angle: f64, tolerance: f64) -> impl Iterator<Item = usize> {
+        let width = 2.0 * PI / self.bins as f64;
+        let slack = tolerance + 1e-9;
+        let lo = ((angle - slack + PI) / width).floor() as i64;
+        let hi = ((angle + slack + PI) / width).floor() as i64;
+        let n = self.bins as i64;
+        let hi = hi.min(lo + n - 1);
+        (lo..=hi).map(move |b| b.rem_euclid(n) as usize)
+    }
+
+    /// Every pair whose bucket can hold a pair within the tolerances of `(distance, rel_a, rel_b)`;
+    /// the caller applies the exact tests.
+    fn near(
+        &self,
+        distance_m: f64,
+        relative_rad: [f64; 2],
+        distance_tolerance_m: f64,
+        direction_tolerance_rad: f64,
+        mut visit: impl FnMut(&MapPair),
+    ) {
+        if self.pairs.is_empty() {
+            return;
+        }
+        let lo =
+            quantise(distance_m - distance_tolerance_m, self.distance_cell_m) - self.first_cell;
+        let hi =
+            quantise(distance_m + distance_tolerance_m, self.distance_cell_m) - self.first_cell;
+        let (lo, hi) = (lo.max(0), hi.min(self.cells as i32 - 1));
+        for cell in lo..=hi {
+            for a in self.bins_near(relative_rad[0], direction_tolerance_rad) {
+                for b in self.bins_near(relative_rad[1], direction_tolerance_rad) {
+                    let k = self.bucket(cell as usize, a, b);
+                    let range = self.starts[k] as usize..self.starts[k + 1] as usize;
+                    self.pairs[range].iter().for_each(&mut visit);
+                }
+            }
+        }
+    }
+}
+
 /// What proposed a hypothesis.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum HypothesisSource {
@@ -303,8 +409,7 @@ pub struct MapFeatures {
     keypoints: Vec<MapKeypoint>,
     /// Sorted by `(cell(s0), cell(s1), cell(s2))` with cells of `side_tolerance_m` (see [`quantise`]).
     triangles: Vec<MapTriangle>,
-    /// Sorted by distance.
-    pairs: Vec<MapPair>,
+    pairs: PairIndex,
     stats: MapFeatureStats,
 }
 
@@ -448,7 +553,7 @@ impl MapFeatures {
 
         let points: Vec<Point2<f64>> = keypoints.iter().map(|k| k.position_m).collect();
         let dirs: Vec<f64> = keypoints.iter().map(|k| k.direction_rad).collect();
-        let mut pairs: Vec<MapPair> = pair_ids
+        let pairs: Vec<MapPair> = pair_ids
             .iter()
             .map(|&(a, b)| {
                 let (d, ra, rb) = pair_invariants(
@@ -464,11 +569,11 @@ impl MapFeatures {
                 }
             })
             .collect();
-        pairs.sort_by(|a, b| {
-            a.distance_m
-                .total_cmp(&b.distance_m)
-                .then(a.ends.cmp(&b.ends))
-        });
+        let pairs = PairIndex::new(
+            pairs,
+            config.side_tolerance_m,
+            config.direction_tolerance_rad,
+        );
 
         let cell = config.side_tolerance_m;
         let mut triangles: Vec<(MapTriangle, [i32; 3])> = triple_ids
@@ -490,14 +595,14 @@ impl MapFeatures {
         triangles.sort_by(|a, b| a.1.cmp(&b.1).then(a.0.vertices.cmp(&b.0.vertices)));
         let mut triangles: Vec<MapTriangle> = triangles.into_iter().map(|(t, _)| t).collect();
         triangles.shrink_to_fit();
-        pairs.shrink_to_fit();
         let memory_bytes = keypoints.capacity() * std::mem::size_of::<MapKeypoint>()
             + triangles.capacity() * std::mem::size_of::<MapTriangle>()
-            + pairs.capacity() * std::mem::size_of::<MapPair>();
+            + pairs.pairs.capacity() * std::mem::size_of::<MapPair>()
+            + pairs.starts.capacity() * std::mem::size_of::<u32>();
         let stats = MapFeatureStats {
             keypoints: keypoints.len(),
             triangles: triangles.len(),
-            pairs: pairs.len(),
+            pairs: pairs.pairs.len(),
             memory_bytes,
             ..Default::default()
         };
@@ -627,24 +732,16 @@ impl MapFeatures {
                         continue;
                     }
                     stats.scan_pairs += 1;
-                    let lo = self
-                        .pairs
-                        .partition_point(|p| (p.distance_m as f64) < d - tol);
                     // The map pair is stored one way round; both orders of the scan pair are tried.
-                    let orders = [(a, b), (b, a)].map(|(s, t)| {
+                    for (s, t) in [(a, b), (b, a)] {
                         let (_, rs, rt) = pair_invariants(&point(s), dir(s), &point(t), dir(t));
-                        (s, t, rs, rt)
-                    });
-                    for pair in self.pairs[lo..].iter() {
-                        if pair.distance_m as f64 > d + tol {
-                            break;
-                        }
-                        stats.lookups += 1;
-                        for &(s, t, rs, rt) in &orders {
-                            if angle_diff(rs, pair.relative_rad[0] as f64).abs() > dtol
+                        self.pairs.near(d, [rs, rt], tol, dtol, |pair| {
+                            stats.lookups += 1;
+                            if (pair.distance_m as f64 - d).abs() > tol
+                                || angle_diff(rs, pair.relative_rad[0] as f64).abs() > dtol
                                 || angle_diff(rt, pair.relative_rad[1] as f64).abs() > dtol
                             {
-                                continue;
+                                return;
                             }
                             let m = pair.ends.map(|e| e as usize);
                             let Some(map_from_laser) = fit_rigid_weighted(
@@ -655,7 +752,7 @@ impl MapFeatures {
                                 ],
                                 &[1.0, 1.0],
                             ) else {
-                                continue;
+                                return;
                             };
                             // The fit uses the points only; the directions must agree with its rotation too.
                             let theta = map_from_laser.rotation.angle();
@@ -665,7 +762,7 @@ impl MapFeatures {
                                     .abs()
                                     > dtol
                             {
-                                continue;
+                                return;
                             }
                             stats.candidates += 1;
                             // Sec. 3.3: the descriptors decide how much a geometric match is worth.
@@ -683,15 +780,14 @@ impl MapFeatures {
                                 source: HypothesisSource::Pair,
                                 correspondences: [(s, m[0]), (t, m[1]), (usize::MAX, usize::MAX)],
                             });
-                        }
+                        });
                     }
                 }
             }
         }
 
-        let mut hypotheses = cluster(proposals, c);
-        stats.clusters = hypotheses.len();
-        hypotheses.truncate(c.max_hypotheses);
+        let (hypotheses, clusters) = cluster(proposals, c, c.max_hypotheses);
+        stats.clusters = clusters;
         stats.kept = hypotheses.len();
         stats.time_s = start.elapsed().as_secs_f64();
         (hypotheses, stats)
@@ -797,7 +893,12 @@ struct Proposal {
 }
 
 /// Greedy clustering: best proposals first, each joins the first earlier cluster within the tolerances.
-fn cluster(mut proposals: Vec<Proposal>, c: &TriangleConfig) -> Vec<Hypothesis> {
+/// Returns the best `max` clusters, ranked, and how many there were.
+fn cluster(
+    mut proposals: Vec<Proposal>,
+    c: &TriangleConfig,
+    max: usize,
+) -> (Vec<Hypothesis>, usize) {
     proposals.sort_by(|a, b| {
         b.score.total_cmp(&a.score).then_with(|| {
             let (ta, tb) = (
@@ -810,53 +911,70 @@ fn cluster(mut proposals: Vec<Proposal>, c: &TriangleConfig) -> Vec<Hypothesis> 
         })
     });
     let cell = c.cluster_distance_m.max(1e-3);
-    let key = |p: &Pose2| {
+    // Heading bins at least `cluster_angle_rad` wide: a proposal's cluster lies in its own bin or a
+    // neighbouring one, so a crowded place (many headings proposed at one spot) is not searched whole.
+    let bins = ((2.0 * PI / c.cluster_angle_rad.max(1e-3)).floor() as i64).max(1);
+    let bin_width = 2.0 * PI / bins as f64;
+    let key = |t: &Vector2<f64>, heading: f64| {
         (
-            (p.translation.x / cell).floor() as i64,
-            (p.translation.y / cell).floor() as i64,
+            (t.x / cell).floor() as i64,
+            (t.y / cell).floor() as i64,
+            (((heading + PI) / bin_width).floor() as i64).rem_euclid(bins),
         )
     };
-    let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
-    let mut out: Vec<Hypothesis> = Vec::new();
-    for p in proposals {
-        let (kx, ky) = key(&p.map_from_laser);
+    /// A cluster while proposals are assigned: its first (best) proposal and the tallies.
+    struct Tally {
+        first: usize,
+        translation: Vector2<f64>,
+        heading: f64,
+        votes: usize,
+        support: f64,
+    }
+    let mut grid: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();
+    let mut tallies: Vec<Tally> = Vec::new();
+    for (i, p) in proposals.iter().enumerate() {
+        let t = p.map_from_laser.translation.vector;
+        let heading = p.map_from_laser.rotation.angle();
+        let (kx, ky, kh) = key(&t, heading);
         let mut found = None;
         'search: for dx in -1..=1 {
             for dy in -1..=1 {
-                if let Some(list) = grid.get(&(kx + dx, ky + dy)) {
-                    for &h in list {
-                        let q = &out[h].map_from_laser;
-                        let dt =
-                            (q.translation.vector - p.map_from_laser.translation.vector).norm();
-                        let dr =
-                            angle_diff(q.rotation.angle(), p.map_from_laser.rotation.angle()).abs();
-                        if dt <= c.cluster_distance_m && dr <= c.cluster_angle_rad {
-                            found = Some(h);
-                            break 'search;
-                        }
-                    }
+                // The earliest matching cluster of this place, whichever heading bin holds it.
+                let mut earliest: Option<usize> = None;
+                for dh in -1..=1 {
+                    let Some(list) = grid.get(&(kx + dx, ky + dy, (kh + dh).rem_euclid(bins)))
+                    else {
+                        continue;
+                    };
+                    let hit = list.iter().copied().find(|&h| {
+                        let q = &tallies[h];
+                        (q.translation - t).norm() <= c.cluster_distance_m
+                            && angle_diff(q.heading, heading).abs() <= c.cluster_angle_rad
+                    });
+                    earliest = match (earliest, hit) {
+                        (Some(a), Some(b)) => Some(a.min(b)),
+                        (a, b) => a.or(b),
+                    };
+                }
+                if earliest.is_some() {
+                    found = earliest;
+                    break 'search;
                 }
             }
         }
         match found {
             Some(h) => {
-                out[h].votes += 1;
-                out[h].support += p.score;
+                tallies[h].votes += 1;
+                tallies[h].support += p.score;
             }
             None => {
-                grid.entry((kx, ky)).or_default().push(out.len());
-                out.push(Hypothesis {
-                    map_from_laser: p.map_from_laser,
-                    score: p.score,
+                grid.entry((kx, ky, kh)).or_default().push(tallies.len());
+                tallies.push(Tally {
+                    first: i,
+                    translation: t,
+                    heading,
                     votes: 1,
                     support: p.score,
-                    source: p.source,
-                    correspondences: p
-                        .correspondences
-                        .iter()
-                        .copied()
-                        .filter(|&(s, _)| s != usize::MAX)
-                        .collect(),
                 });
             }
         }
@@ -864,13 +982,38 @@ fn cluster(mut proposals: Vec<Proposal>, c: &TriangleConfig) -> Vec<Hypothesis> 
     // Ranking by support: a pose that many independent triangles and pairs agree on beats one lucky match.
     // On Intel, ranking by support puts a correct pose first for 75.7 % of the localizable queries, by the
     // best score alone 20.5 % (pairs with two perfect-looking descriptors are common), by votes 71.9 %.
-    out.sort_by(|a, b| {
+    tallies.sort_by(|a, b| {
         b.support
             .total_cmp(&a.support)
-            .then(b.score.total_cmp(&a.score))
+            .then(
+                proposals[b.first]
+                    .score
+                    .total_cmp(&proposals[a.first].score),
+            )
             .then(b.votes.cmp(&a.votes))
     });
-    out
+    let count = tallies.len();
+    let hypotheses = tallies
+        .iter()
+        .take(max)
+        .map(|t| {
+            let p = &proposals[t.first];
+            Hypothesis {
+                map_from_laser: p.map_from_laser,
+                score: p.score,
+                votes: t.votes,
+                support: t.support,
+                source: p.source,
+                correspondences: p
+                    .correspondences
+                    .iter()
+                    .copied()
+                    .filter(|&(s, _)| s != usize::MAX)
+                    .collect(),
+            }
+        })
+        .collect();
+    (hypotheses, count)
 }
 
 /// A triangle in canonical order (see [`MapTriangle`]).
@@ -1174,6 +1317,70 @@ mod tests {
         let vps = viewpoints(&grid, &field, &config);
         assert!(!vps.is_empty());
         assert!(vps.iter().all(|v| field.at_point(v).unwrap() as f64 >= 0.3));
+    }
+
+    #[test]
+    fn pair_buckets_hold_every_pair_within_the_tolerances() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (tol, dtol) = (0.2, 20f64.to_radians());
+        let pairs: Vec<MapPair> = (0..5000)
+            .map(|i| MapPair {
+                distance_m: rng.random_range(1.5..15.0),
+                ends: [i, i + 1],
+                relative_rad: [
+                    wrap_angle(rng.random_range(-PI..=PI)) as f32,
+                    wrap_angle(rng.random_range(-PI..=PI)) as f32,
+                ],
+            })
+            .collect();
+        let index = PairIndex::new(pairs.clone(), tol, dtol);
+        let within = |p: &MapPair, d: f64, r: [f64; 2]| {
+            (p.distance_m as f64 - d).abs() <= tol
+                && angle_diff(r[0], p.relative_rad[0] as f64).abs() <= dtol
+                && angle_diff(r[1], p.relative_rad[1] as f64).abs() <= dtol
+        };
+        let mut inspected = 0;
+        for q in 0..500 {
+            // Queries near stored pairs (borders of buckets included) and at random.
+            let (d, r) = if q % 2 == 0 {
+                let p = &pairs[q * 7];
+                let (dd, da, db) = (
+                    rng.random_range(-tol..=tol),
+                    rng.random_range(-dtol..=dtol),
+                    rng.random_range(-dtol..=dtol),
+                );
+                (
+                    p.distance_m as f64 + dd,
+                    [
+                        wrap_angle(p.relative_rad[0] as f64 + da),
+                        wrap_angle(p.relative_rad[1] as f64 + db),
+                    ],
+                )
+            } else {
+                (
+                    rng.random_range(1.0..16.0),
+                    [rng.random_range(-PI..=PI), rng.random_range(-PI..=PI)],
+                )
+            };
+            let mut expected: Vec<[u32; 2]> = pairs
+                .iter()
+                .filter(|p| within(p, d, r))
+                .map(|p| p.ends)
+                .collect();
+            let mut found = Vec::new();
+            index.near(d, r, tol, dtol, |p| {
+                inspected += 1;
+                if within(p, d, r) {
+                    found.push(p.ends);
+                }
+            });
+            expected.sort_unstable();
+            found.sort_unstable();
+            assert_eq!(found, expected, "query {q}: d {d}, r {r:?}");
+        }
+        // The point of the buckets: far fewer pairs inspected than a distance window would.
+        assert!(inspected < 500 * 5000 / 20, "{inspected}");
     }
 
     #[test]
