@@ -115,6 +115,10 @@ pub struct IndexStats {
     pub icp_ms: f64,
     /// Max-pooled grids of branch and bound [ms].
     pub bnb_ms: f64,
+    /// Virtual viewpoints the map keypoints were observed from.
+    pub map_viewpoints: usize,
+    /// Their lattice spacing [m] (wider than configured when the viewpoint budget capped it).
+    pub viewpoint_spacing_m: f64,
     /// Map keypoints after merging.
     pub map_keypoints: usize,
     /// Triangles indexed.
@@ -251,6 +255,8 @@ impl MapIndex {
             features_ms,
             icp_ms,
             bnb_ms,
+            map_viewpoints: features.stats().viewpoints,
+            viewpoint_spacing_m: features.stats().viewpoint_spacing_m,
             map_keypoints: features.keypoints().len(),
             map_triangles: features.stats().triangles,
             map_points,

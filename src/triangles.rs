@@ -50,6 +50,11 @@ use std::time::Instant;
 pub struct TriangleConfig {
     /// Distance between virtual viewpoints on the lattice [m]. Default 0.5 (team measurement).
     pub viewpoint_spacing_m: f64,
+    /// At most this many viewpoints: a map whose lattice holds more is observed from a wider lattice
+    /// (the spacing grows until the count fits), so indexing time stays bounded on large maps. Default
+    /// 8000: above every indoor map of the shared data (the Infinite Corridor has the most), while the
+    /// 275 x 255 m Freiburg campus (79k viewpoints at 0.5 m, 196 s) gets about 1.6 m.
+    pub max_viewpoints: usize,
     /// Smallest distance of a viewpoint from the nearest occupied cell [m]; viewpoints sit only on free
     /// cells. Default 0.3 (a robot's laser is never inside a wall).
     pub min_clearance_m: f64,
@@ -99,6 +104,7 @@ impl Default for TriangleConfig {
     fn default() -> Self {
         Self {
             viewpoint_spacing_m: 0.5,
+            max_viewpoints: 8000,
             min_clearance_m: 0.3,
             virtual_beams: 720,
             virtual_range_max_m: 30.0,
@@ -134,6 +140,9 @@ impl TriangleConfig {
                 "viewpoint_spacing_m",
                 "must be a finite number of metres >= 0.001",
             );
+        }
+        if self.max_viewpoints == 0 {
+            return err("max_viewpoints", "must be at least 1");
         }
         if !(self.min_clearance_m.is_finite() && self.min_clearance_m >= 0.0) {
             return err("min_clearance_m", "must be a finite number of metres >= 0");
@@ -385,6 +394,8 @@ pub struct HypothesisStats {
 pub struct MapFeatureStats {
     /// Virtual viewpoints used.
     pub viewpoints: usize,
+    /// Their lattice spacing [m]: `viewpoint_spacing_m`, or wider when `max_viewpoints` capped them.
+    pub viewpoint_spacing_m: f64,
     /// Keypoint observations over all virtual scans (before merging).
     pub observations: usize,
     /// Merged clusters before the `min_views` filter.
@@ -438,7 +449,7 @@ impl MapFeatures {
         config.validate()?;
         let start = Instant::now();
         let field = grid.distance_field();
-        let viewpoints = viewpoints(grid, &field, config);
+        let (viewpoints, spacing_m) = viewpoints(grid, &field, config);
         let per_view: Vec<Vec<Observation>> = viewpoints
             .par_iter()
             .enumerate()
@@ -464,6 +475,7 @@ impl MapFeatures {
             merge(&observations, viewpoints.len(), config, &viewpoints);
         let mut features = Self::assemble(keypoints, &views, config);
         features.stats.viewpoints = viewpoints.len();
+        features.stats.viewpoint_spacing_m = spacing_m;
         features.stats.observations = observations.len();
         features.stats.clusters = clusters;
         features.stats.time_s = start.elapsed().as_secs_f64();
@@ -1067,9 +1079,32 @@ fn quantise(x: f64, cell: f64) -> i32 {
 }
 
 /// Viewpoints: free cells on a lattice of `viewpoint_spacing_m` with at least `min_clearance_m` to the
-/// nearest occupied cell, map frame, row by row from the bottom.
-fn viewpoints(grid: &OccupancyGrid, field: &DistanceField, c: &TriangleConfig) -> Vec<Point2<f64>> {
-    let step = ((c.viewpoint_spacing_m / grid.resolution_m()).round() as usize).max(1);
+/// nearest occupied cell, map frame, row by row from the bottom; the lattice is widened until at most
+/// `max_viewpoints` remain. Returns them and the spacing used [m].
+fn viewpoints(
+    grid: &OccupancyGrid,
+    field: &DistanceField,
+    c: &TriangleConfig,
+) -> (Vec<Point2<f64>>, f64) {
+    let mut step = ((c.viewpoint_spacing_m / grid.resolution_m()).round() as usize).max(1);
+    loop {
+        let found = lattice(grid, field, c.min_clearance_m, step);
+        if found.len() <= c.max_viewpoints {
+            return (found, step as f64 * grid.resolution_m());
+        }
+        // Viewpoints scale with the inverse square of the spacing.
+        let ratio = (found.len() as f64 / c.max_viewpoints as f64).sqrt();
+        step = ((step as f64 * ratio).ceil() as usize).max(step + 1);
+    }
+}
+
+/// Free cells every `step` cells with at least `min_clearance_m` to the nearest occupied cell.
+fn lattice(
+    grid: &OccupancyGrid,
+    field: &DistanceField,
+    min_clearance_m: f64,
+    step: usize,
+) -> Vec<Point2<f64>> {
     let mut out = Vec::new();
     for row in (step / 2..grid.height()).step_by(step) {
         for col in (step / 2..grid.width()).step_by(step) {
@@ -1079,7 +1114,7 @@ fn viewpoints(grid: &OccupancyGrid, field: &DistanceField, c: &TriangleConfig) -
             }
             if field
                 .at_cell(cell)
-                .is_some_and(|d| d as f64 >= c.min_clearance_m)
+                .is_some_and(|d| d as f64 >= min_clearance_m)
             {
                 out.push(grid.cell_center(cell));
             }
@@ -1314,9 +1349,23 @@ mod tests {
             );
         }
         // Viewpoints keep their clearance and sit on the lattice.
-        let vps = viewpoints(&grid, &field, &config);
+        let (vps, spacing) = viewpoints(&grid, &field, &config);
         assert!(!vps.is_empty());
         assert!(vps.iter().all(|v| field.at_point(v).unwrap() as f64 >= 0.3));
+        assert_eq!(spacing, 0.5);
+        // A budget widens the lattice until it fits.
+        let capped = TriangleConfig {
+            max_viewpoints: vps.len() / 5,
+            ..config
+        };
+        let (few, wider) = viewpoints(&grid, &field, &capped);
+        assert!(
+            !few.is_empty() && few.len() <= vps.len() / 5,
+            "{}",
+            few.len()
+        );
+        assert!(wider > 1.0, "{wider}");
+        assert!(few.iter().all(|v| field.at_point(v).unwrap() as f64 >= 0.3));
     }
 
     #[test]

@@ -833,12 +833,14 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
         MapIndex::build(&map.grid, &LocalizerConfig::default()).context("indexing the map")?;
     let s = index.stats();
     eprintln!(
-        "map indexed in {:.0} ms (distance field {:.0}, keypoints and triangles {:.0}, ICP trees {:.0}, branch-and-bound grids {:.0}): {} map keypoints, {} triangles, {} occupied points",
+        "map indexed in {:.0} ms (distance field {:.0}, keypoints and triangles {:.0}, ICP trees {:.0}, branch-and-bound grids {:.0}): {} viewpoints every {:.2} m, {} map keypoints, {} triangles, {} occupied points",
         started.elapsed().as_secs_f64() * 1e3,
         s.verify_ms,
         s.features_ms,
         s.icp_ms,
         s.bnb_ms,
+        s.map_viewpoints,
+        s.viewpoint_spacing_m,
         s.map_keypoints,
         s.map_triangles,
         s.map_points
