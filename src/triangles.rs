@@ -42,6 +42,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::f64::consts::PI;
+use std::hash::{BuildHasherDefault, Hasher};
 use std::time::Instant;
 
 /// Settings of the triangle stage (map side and query side).
@@ -923,17 +924,7 @@ fn cluster(
         })
     });
     let cell = c.cluster_distance_m.max(1e-3);
-    // Heading bins at least `cluster_angle_rad` wide: a proposal's cluster lies in its own bin or a
-    // neighbouring one, so a crowded place (many headings proposed at one spot) is not searched whole.
-    let bins = ((2.0 * PI / c.cluster_angle_rad.max(1e-3)).floor() as i64).max(1);
-    let bin_width = 2.0 * PI / bins as f64;
-    let key = |t: &Vector2<f64>, heading: f64| {
-        (
-            (t.x / cell).floor() as i64,
-            (t.y / cell).floor() as i64,
-            (((heading + PI) / bin_width).floor() as i64).rem_euclid(bins),
-        )
-    };
+    let key = |t: &Vector2<f64>| ((t.x / cell).floor() as i64, (t.y / cell).floor() as i64);
     /// A cluster while proposals are assigned: its first (best) proposal and the tallies.
     struct Tally {
         first: usize,
@@ -942,35 +933,27 @@ fn cluster(
         votes: usize,
         support: f64,
     }
-    let mut grid: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();
+    // Thousands of proposals per scan, nine look-ups each: a multiplicative hash of the cell, not SipHash.
+    let mut grid: HashMap<(i64, i64), Vec<usize>, BuildHasherDefault<CellHasher>> =
+        HashMap::default();
     let mut tallies: Vec<Tally> = Vec::new();
     for (i, p) in proposals.iter().enumerate() {
         let t = p.map_from_laser.translation.vector;
         let heading = p.map_from_laser.rotation.angle();
-        let (kx, ky, kh) = key(&t, heading);
+        let (kx, ky) = key(&t);
         let mut found = None;
         'search: for dx in -1..=1 {
             for dy in -1..=1 {
-                // The earliest matching cluster of this place, whichever heading bin holds it.
-                let mut earliest: Option<usize> = None;
-                for dh in -1..=1 {
-                    let Some(list) = grid.get(&(kx + dx, ky + dy, (kh + dh).rem_euclid(bins)))
-                    else {
-                        continue;
-                    };
-                    let hit = list.iter().copied().find(|&h| {
+                if let Some(list) = grid.get(&(kx + dx, ky + dy)) {
+                    for &h in list {
                         let q = &tallies[h];
-                        (q.translation - t).norm() <= c.cluster_distance_m
+                        if (q.translation - t).norm() <= c.cluster_distance_m
                             && angle_diff(q.heading, heading).abs() <= c.cluster_angle_rad
-                    });
-                    earliest = match (earliest, hit) {
-                        (Some(a), Some(b)) => Some(a.min(b)),
-                        (a, b) => a.or(b),
-                    };
-                }
-                if earliest.is_some() {
-                    found = earliest;
-                    break 'search;
+                        {
+                            found = Some(h);
+                            break 'search;
+                        }
+                    }
                 }
             }
         }
@@ -980,7 +963,7 @@ fn cluster(
                 tallies[h].support += p.score;
             }
             None => {
-                grid.entry((kx, ky, kh)).or_default().push(tallies.len());
+                grid.entry((kx, ky)).or_default().push(tallies.len());
                 tallies.push(Tally {
                     first: i,
                     translation: t,
@@ -1026,6 +1009,27 @@ fn cluster(
         })
         .collect();
     (hypotheses, count)
+}
+
+/// Fx-style hasher for small integer keys (the clustering's cell coordinates): one multiply per word.
+#[derive(Default)]
+struct CellHasher(u64);
+
+impl Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_i64(&mut self, x: i64) {
+        self.write_u64(x as u64);
+    }
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
 }
 
 /// A triangle in canonical order (see [`MapTriangle`]).
