@@ -72,7 +72,10 @@ pub struct BnbConfig {
     /// for ICP to converge from the result. Default 1 deg.
     pub angular_step_max_rad: f64,
     /// Number of precomputed grids, widths `1, 2, ..., 2^(depth-1)` cells (Hess et al. use 7).
-    /// Deeper trees prune more per node but score looser bounds at the top. Default 7.
+    /// Deeper trees prune more per node but score looser bounds at the top. Default 6 (the answer
+    /// does not depend on it; every 3rd localizable query of the two cases, one thread, CPU time of
+    /// the search: depth 5 / 6 / 7 / 8 took a median 80 / 60 / 81 / 106 ms on intel and 410 / 432 /
+    /// 494 / 518 ms on aces).
     pub branch_and_bound_depth: u32,
     /// Smallest mean likelihood [0, 1] a candidate must reach. Default 0.55 (Cartographer's global
     /// constraint builder uses 0.6 on its own probability grids; ours are blurred and floor free
@@ -110,7 +113,8 @@ pub struct BnbConfig {
     pub max_range_m: f64,
     /// Voxel-filter cell [m]: one endpoint (the first in beam order) is kept per square of this
     /// side, so dense near-range returns do not dominate the score and the search is faster.
-    /// 0 disables the filter. Default 0.1 m.
+    /// 0 disables the filter. Default 0.2 m (every 3rd localizable query of the two cases: the same
+    /// correct and wrong rates as 0.1 m at 0.6x the search time; 0.3 m kept them too, at 0.4-0.6x).
     pub point_subsample_m: f64,
     /// Scans with fewer usable points than this return no candidate. Default 10.
     pub min_points: usize,
@@ -127,7 +131,7 @@ impl Default for BnbConfig {
             angular_step_rad: Some(1.0_f64.to_radians()),
             angular_step_min_rad: 0.2_f64.to_radians(),
             angular_step_max_rad: 1.0_f64.to_radians(),
-            branch_and_bound_depth: 7,
+            branch_and_bound_depth: 6,
             min_score: 0.55,
             max_candidates_returned: 8,
             min_relative_score: 0.8,
@@ -137,7 +141,7 @@ impl Default for BnbConfig {
             free_probability: 0.1,
             unknown_probability: 0.2,
             max_range_m: 30.0,
-            point_subsample_m: 0.1,
+            point_subsample_m: 0.2,
             min_points: 10,
         }
     }
@@ -1115,7 +1119,10 @@ mod tests {
     fn config_round_trips_through_json_with_defaults_for_missing_fields() {
         let c: BnbConfig = serde_json::from_str(r#"{"min_score": 0.6}"#).unwrap();
         assert_eq!(c.min_score, 0.6);
-        assert_eq!(c.branch_and_bound_depth, 7);
+        assert_eq!(
+            c.branch_and_bound_depth,
+            BnbConfig::default().branch_and_bound_depth
+        );
         let text = serde_json::to_string(&c).unwrap();
         assert_eq!(serde_json::from_str::<BnbConfig>(&text).unwrap(), c);
         assert!(serde_json::from_str::<BnbConfig>(r#"{"min_scor": 0.6}"#).is_err());

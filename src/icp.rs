@@ -18,7 +18,8 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct IcpConfig {
-    /// Most Gauss-Newton iterations.
+    /// Most Gauss-Newton iterations. Default 30 (15 took 0.7-0.75x the refinement time, but the fast
+    /// path alone gave one more wrong answer on every 3rd localizable query of the ACES case).
     pub max_iterations: usize,
     /// Correspondences farther than this are dropped in the first iteration [m].
     pub initial_max_distance_m: f64,
