@@ -24,8 +24,9 @@
 //! - **Co-visibility.** Only keypoints seen together from one virtual viewpoint form map triangles and pairs:
 //!   a real scan can only ever see such sets, and this bounds the index (a 2000-keypoint map does not give
 //!   `2000^3` triangles).
-//! - **Range queries.** Triangles are sorted by their quantised keys and pairs by distance, and looked up in
-//!   tolerance windows (falkolib's CCDA), never compared all against all.
+//! - **Range queries.** Triangles are sorted by their quantised keys and pairs bucketed by distance and both
+//!   relative directions, and looked up in tolerance windows (falkolib's CCDA), never compared all against
+//!   all.
 //!
 //! Hypotheses that agree within `cluster_distance_m` / `cluster_angle_rad` are merged; each keeps its best
 //! member and counts the votes.
