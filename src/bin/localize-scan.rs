@@ -1094,7 +1094,29 @@ fn run_mcl_sequence(
         args.odom_topic.as_deref(),
     )?;
     eprintln!("mcl: {odometry}");
-    warn_on_coarse_stamps(&scans_path.display().to_string(), &queries);
+    let from_records = matches!(
+        args.odometry,
+        OdometrySource::Auto | OdometrySource::Records
+    );
+    if stamps_are_coarse(&queries) {
+        let by_order = if from_records && io::scan_source_kind(scans_path) == ScanSourceKind::Carmen
+        {
+            io::carmen::odometry_before_each_scan(scans_path)?
+        } else {
+            Vec::new()
+        };
+        if by_order.iter().any(Option::is_some) {
+            // Stamps that cannot order readings: the last ODOM line before each scan in the file.
+            for q in &mut queries {
+                q.odom_pose = by_order.get(q.index).copied().flatten();
+            }
+            eprintln!("mcl: stamps repeat, so odometry is matched to scans by file order");
+        } else {
+            eprintln!(
+                "mcl: warning: most scans repeat the previous scan's stamp; odometry matched by time cannot move between them (MCL then sees no motion)"
+            );
+        }
+    }
     let started = Instant::now();
     let map = MclMap::new(grid, &config).context("preparing the map for MCL")?;
     eprintln!(
@@ -1221,8 +1243,30 @@ fn run_mcl_compare(args: &MclCompareArgs) -> Result<()> {
             eval_case_from_dir(source)?
         };
         let track = OdometryTrack::new(io::read_odometry(odometry_path, None)?);
-        let attached = mcl_compare::attach_odometry(&mut case.queries, &track);
-        warn_on_coarse_stamps(&case.name, &case.queries);
+        let mut attached = mcl_compare::attach_odometry(&mut case.queries, &track);
+        if *is_log && stamps_are_coarse(&case.queries) {
+            // Stamps that cannot order readings (csail, infinite-corridor): the last ODOM line
+            // before each scan in the file. The queries are the log's second half.
+            let by_order = io::carmen::odometry_before_each_scan(odometry_path)?;
+            let first_query = by_order.len() - case.queries.len();
+            for (q, pose) in case.queries.iter_mut().zip(&by_order[first_query..]) {
+                q.odom_pose = *pose;
+            }
+            attached = case
+                .queries
+                .iter()
+                .filter(|q| q.odom_pose.is_some())
+                .count();
+            eprintln!(
+                "{}: stamps repeat, so odometry is matched to scans by file order",
+                case.name
+            );
+        } else if stamps_are_coarse(&case.queries) {
+            eprintln!(
+                "{}: warning: most scans repeat the previous scan's stamp; odometry matched by time cannot move between them (MCL then sees no motion)",
+                case.name
+            );
+        }
         let index = MapIndex::build(&case.grid, &localizer_config)?;
         let map = MclMap::new(&case.grid, &mcl_config).context("preparing the map for MCL")?;
         let prepared_s = started.elapsed().as_secs_f64();
@@ -1259,18 +1303,12 @@ fn run_mcl_compare(args: &MclCompareArgs) -> Result<()> {
     Ok(())
 }
 
-/// Warns when the scans' stamps cannot place odometry: some logs print stamps with 6 significant
-/// digits (`1.13486e+09`, csail and infinite-corridor), so many scans share one stamp and the
-/// odometry matched by time does not move between them.
-fn warn_on_coarse_stamps(name: &str, queries: &[ScanRecord]) {
+/// Whether the scans' stamps are too coarse to match odometry by time (more than a tenth of the scans
+/// repeat the previous stamp).
+fn stamps_are_coarse(queries: &[ScanRecord]) -> bool {
     let repeated = queries
         .windows(2)
         .filter(|w| w[1].scan.stamp_s == w[0].scan.stamp_s)
         .count();
-    if repeated * 10 > queries.len() {
-        eprintln!(
-            "{name}: warning: {repeated} of {} scans repeat the previous scan's stamp; odometry matched by time cannot move between them (MCL then sees no motion)",
-            queries.len()
-        );
-    }
+    repeated * 10 > queries.len()
 }

@@ -189,6 +189,28 @@ pub fn read_odometry(path: &Path) -> Result<Vec<OdometryRecord>, ReadError> {
     Ok(out)
 }
 
+/// For each laser scan (FLASER, ROBOTLASER1) in file order, the odometry pose of the last ODOM line
+/// before it (`None` before the first ODOM line).
+///
+/// Matching by file order, not by stamp, serves logs whose stamps are too coarse to order readings
+/// (`1.13486e+09` in the csail and infinite-corridor corrected logs: every scan of a run shares it).
+pub fn odometry_before_each_scan(path: &Path) -> Result<Vec<Option<Pose2>>, ReadError> {
+    let mut lines = Lines::open(path)?;
+    let mut last = None;
+    let mut out = Vec::new();
+    while let Some(line_no) = lines.next_line()? {
+        match keyword(&lines.buf) {
+            Keyword::Odom => {
+                let record = parse_odom(&lines.buf).map_err(|k| lines.error_at(line_no, k))?;
+                last = Some(record.odom_from_base);
+            }
+            Keyword::Flaser | Keyword::RobotLaser1 => out.push(last),
+            Keyword::Param | Keyword::Other => {}
+        }
+    }
+    Ok(out)
+}
+
 /// Reads a whole CARMEN log and summarises it; every FLASER, ROBOTLASER1 and ODOM line is checked.
 pub fn log_info(path: &Path) -> Result<LogInfo, ReadError> {
     let mut lines = Lines::open(path)?;

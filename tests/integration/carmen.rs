@@ -745,3 +745,43 @@ proptest! {
         exercise(&write(&dir, "b.clf.gz", &gzip(text.as_bytes())));
     }
 }
+
+#[test]
+fn odometry_before_each_scan_follows_file_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let flaser = |x: f64| format!("FLASER 2 1.0 1.0 {x} 0 0 {x} 0 0 5.0 host 5.0\n");
+    let text = format!(
+        "{}ODOM 1 0 0 0 0 0 5.0 host 5.0\n{}{}ODOM 2 0 0.5 0 0 0 5.0 host 5.0\nPARAM a b\n{}",
+        flaser(0.0),
+        flaser(1.0),
+        flaser(1.5),
+        flaser(2.0)
+    );
+    let path = write(&dir, "order.clf", text.as_bytes());
+    let poses = cifloc::io::carmen::odometry_before_each_scan(&path).unwrap();
+    let xs: Vec<Option<(f64, f64)>> = poses
+        .iter()
+        .map(|p| p.map(|p| (p.translation.x, p.rotation.angle())))
+        .collect();
+    assert_eq!(
+        xs,
+        vec![None, Some((1.0, 0.0)), Some((1.0, 0.0)), Some((2.0, 0.5))]
+    );
+    // One per scan on a real log whose stamps cannot order them (csail: every stamp 1.13486e+09).
+    let csail = data("radish-corrected/csail-corrected.log.gz");
+    let poses = cifloc::io::carmen::odometry_before_each_scan(&csail).unwrap();
+    assert_eq!(poses.len(), log_info(&csail).unwrap().scan_count());
+    let moved = poses
+        .windows(2)
+        .filter(|w| matches!(w, [Some(a), Some(b)] if a != b))
+        .count();
+    assert!(
+        moved > poses.len() / 2,
+        "odometry moves between {moved} of {} scans",
+        poses.len()
+    );
+    // A bad ODOM line is an error naming its line.
+    let path = write(&dir, "bad.clf", b"ODOM 1 x 0 0 0 0 5.0\n");
+    let err = cifloc::io::carmen::odometry_before_each_scan(&path).unwrap_err();
+    assert!(err.to_string().contains("line 1"), "{err}");
+}
