@@ -84,6 +84,17 @@ pub enum Method {
     Bnb,
 }
 
+impl Method {
+    /// The command-line spelling (`auto`, `cif`, `bnb`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Auto => "auto",
+            Method::Cif => "cif",
+            Method::Bnb => "bnb",
+        }
+    }
+}
+
 /// Which path produced a candidate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]

@@ -5,12 +5,16 @@
 
 use anyhow::{bail, Context, Result};
 use cifloc::build_map::{build_map, BuildMapConfig};
+use cifloc::eval::cases::{self, EvalCase};
+use cifloc::eval::report;
+use cifloc::eval::run::{self, Progress, Selection};
 use cifloc::geometry::heading;
 use cifloc::io::{self, map_server, ScanRecord, ScanSourceKind};
 use cifloc::localizer::{Localization, LocalizerConfig, MapIndex, Method as LocalizeMethod};
 use cifloc::map::OccupancyGrid;
 use cifloc::verify::Status;
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -39,7 +43,7 @@ enum Command {
     Convert(ConvertArgs),
     /// Run the protocol of EVAL.md: on corrected logs (map from the first half, queries from the second)
     /// or on a case (map, queries, reference CSV), and print the figures per building.
-    Eval(EvalArgs),
+    Eval(Box<EvalArgs>),
 }
 
 #[derive(Args, Debug)]
@@ -54,18 +58,45 @@ struct EvalArgs {
     /// Every `*-corrected.log.gz` in this folder, in name order (e.g. ../shared/data/radish-corrected).
     #[arg(long, value_name = "DIR")]
     all: Option<PathBuf>,
+    /// A case of your own: the map (map_server YAML), with --scans and --gt.
+    #[arg(long, value_name = "MAP.yaml")]
+    map: Option<PathBuf>,
+    /// The query scans of your case: a ROS 2 bag (directory or .mcap) or a CARMEN log.
+    #[arg(long, value_name = "QUERIES")]
+    scans: Option<PathBuf>,
+    /// Ground truth of your case: a CSV `index,x,y,theta[,localizable]` or a TUM trajectory
+    /// `stamp x y z qx qy qz qw` (as evo writes), matched to the scans by stamp.
+    #[arg(long, value_name = "GROUND_TRUTH")]
+    gt: Option<PathBuf>,
+    /// LaserScan topic of your case's bag (default: the only one).
+    #[arg(long)]
+    topic: Option<String>,
+    /// Name of your case in the tables (default: the map file's stem).
+    #[arg(long)]
+    name: Option<String>,
+    /// A TUM reference pose matches the scan of the nearest stamp within this many seconds.
+    #[arg(long, default_value_t = cases::DEFAULT_STAMP_TOLERANCE_S, value_name = "SECONDS")]
+    stamp_tolerance: f64,
     /// Methods to compare, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "auto")]
     methods: Vec<Method>,
-    /// Use every N-th query only.
+    /// Use every N-th query only (query indices that are multiples of N).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     every: u64,
+    /// At most N localizable queries per building, evenly spread over them (after --every);
+    /// `BUILDING=N` sets one building's cap (repeatable).
+    #[arg(long, value_name = "N|BUILDING=N")]
+    max_queries: Vec<String>,
     /// Worker threads; 1 for the published time figures (queries then do not compete for cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// Write results.jsonl (one line per query and method) and summary.json here.
+    /// Write results.jsonl (one line per query and method), summary.json, BUILDING-METHOD.tum
+    /// trajectories and REPORT.md with its figures here.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    /// A paragraph for REPORT.md (e.g. about the machine); repeatable.
+    #[arg(long, value_name = "TEXT")]
+    note: Vec<String>,
     /// Localizer settings (TOML), as for the main command.
     #[arg(long, value_name = "FILE.toml")]
     config: Option<PathBuf>,
@@ -310,91 +341,44 @@ fn run_convert(args: &ConvertArgs) -> Result<()> {
     Ok(())
 }
 
-/// One building's evaluation input: a grid, the queries, and their references.
-struct EvalCase {
-    name: String,
-    grid: OccupancyGrid,
-    queries: Vec<ScanRecord>,
-    references: Vec<Option<cifloc::eval::Reference>>,
-}
+/// Draws one progress bar per building and method on stderr.
+struct ProgressBar(indicatif::ProgressBar);
 
-fn eval_case_from_log(log: &Path) -> Result<EvalCase> {
-    let records: Vec<ScanRecord> = io::carmen::open_laser_scans(log)?.collect::<Result<_, _>>()?;
-    let half = records.len() / 2;
-    let posed: Vec<_> = records[..half]
-        .iter()
-        .filter_map(|r| r.logged_pose.as_ref().map(|p| (p, &r.scan)))
-        .collect();
-    let grid = build_map(posed.iter().copied(), &BuildMapConfig::default())
-        .with_context(|| format!("building the map of {}", log.display()))?;
-    let field = grid.distance_field();
-    let mut queries = Vec::new();
-    let mut references = Vec::new();
-    for (k, r) in records[half..].iter().enumerate() {
-        let pose = r
-            .logged_pose
-            .with_context(|| format!("{}: scan {} has no pose", log.display(), r.index))?;
-        let (localizable, _) = cifloc::eval::localizable(&r.scan, &pose, &field);
-        let mut query = r.clone();
-        query.index = k;
-        query.logged_pose = None;
-        query.odom_pose = None;
-        queries.push(query);
-        references.push(Some(cifloc::eval::Reference {
-            index: k,
-            map_from_laser: pose,
-            localizable,
-        }));
+impl Progress for ProgressBar {
+    fn start(&self, building: &str, method: LocalizeMethod, queries: usize) {
+        self.0.reset();
+        self.0.set_length(queries as u64);
+        self.0
+            .set_message(format!("{building} {}", method.as_str()));
     }
-    let name = log
-        .file_name()
-        .map(|n| n.to_string_lossy().replace("-corrected.log.gz", ""))
-        .unwrap_or_default();
-    Ok(EvalCase {
-        name,
-        grid,
-        queries,
-        references,
-    })
+    fn query_done(&self) {
+        self.0.inc(1);
+    }
 }
 
-fn eval_case_from_dir(dir: &Path) -> Result<EvalCase> {
-    let grid = map_server::read_map(&dir.join("map.yaml"))?.grid;
-    let queries_path = if dir.join("queries.clf").exists() {
-        dir.join("queries.clf")
-    } else {
-        dir.join("queries_ros2")
-    };
-    let queries: Vec<ScanRecord> = io::open_scans(&queries_path, None)?
-        .map(|r| {
-            r.map(|mut q| {
-                q.logged_pose = None;
-                q.odom_pose = None;
-                q
-            })
-        })
-        .collect::<Result<_, _>>()?;
-    let mut references = vec![None; queries.len()];
-    for r in cifloc::eval::read_reference_csv(&dir.join("gt.csv"))? {
-        if let Some(slot) = references.get_mut(r.index) {
-            *slot = Some(r);
+/// `--max-queries N` or `--max-queries BUILDING=N`.
+fn parse_max_queries(values: &[String]) -> Result<(Option<usize>, BTreeMap<String, usize>)> {
+    let mut all = None;
+    let mut by_building = BTreeMap::new();
+    for value in values {
+        let (name, count) = match value.rsplit_once('=') {
+            Some((name, count)) => (Some(name), count),
+            None => (None, value.as_str()),
+        };
+        let count: usize = count.parse().ok().filter(|&c| c > 0).with_context(|| {
+            format!("--max-queries `{value}`: expected N or BUILDING=N with N >= 1")
+        })?;
+        match name {
+            Some(name) => {
+                by_building.insert(name.to_string(), count);
+            }
+            None => all = Some(count),
         }
     }
-    let name = dir
-        .file_name()
-        .map(|n| format!("case {}", n.to_string_lossy()))
-        .unwrap_or_default();
-    Ok(EvalCase {
-        name,
-        grid,
-        queries,
-        references,
-    })
+    Ok((all, by_building))
 }
 
 fn run_eval(args: &EvalArgs) -> Result<()> {
-    use cifloc::eval::{classify, summarize, Scored, Summary};
-    use rayon::prelude::*;
     let mut logs = args.log.clone();
     if let Some(dir) = &args.all {
         let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -408,185 +392,108 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
         found.sort();
         logs.extend(found);
     }
-    if logs.is_empty() && args.case.is_empty() {
-        bail!("give --log CORRECTED_LOG, --all DIR or --case DIR (several allowed)");
+    let user_case = match (&args.map, &args.scans, &args.gt) {
+        (Some(map), Some(scans), Some(gt)) => Some((map, scans, gt)),
+        (None, None, None) => None,
+        _ => bail!("a case of your own needs all three of --map MAP.yaml, --scans QUERIES and --gt GROUND_TRUTH"),
+    };
+    if args.topic.is_some() && user_case.is_none() {
+        bail!("--topic applies to --scans of a case given with --map, --scans and --gt");
     }
+    if logs.is_empty() && args.case.is_empty() && user_case.is_none() {
+        bail!("give --log CORRECTED_LOG, --all DIR, --case DIR (several allowed) or --map, --scans and --gt");
+    }
+    if args.stamp_tolerance.is_nan() || args.stamp_tolerance < 0.0 {
+        bail!("--stamp-tolerance must be a number of seconds >= 0");
+    }
+    let (max_queries, max_queries_by_building) = parse_max_queries(&args.max_queries)?;
+    let selection = Selection {
+        every: args.every as usize,
+        max_queries,
+        max_queries_by_building,
+    };
     set_threads(args.threads)?;
     let config = load_config(args.config.as_deref())?;
-    let mut cases = Vec::new();
+    let methods: Vec<LocalizeMethod> = args.methods.iter().map(|&m| localize_method(m)).collect();
+    let bar = ProgressBar(
+        indicatif::ProgressBar::new(0).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{msg} [{bar:30}] {pos}/{len} queries, {elapsed}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        ),
+    );
+    // Cases are built and evaluated one at a time, so only one map and its index are held at once
+    // beside the results.
+    let mut sources: Vec<Box<dyn Fn() -> Result<EvalCase>>> = Vec::new();
+    let message = &bar.0;
     for log in &logs {
-        cases.push(eval_case_from_log(log)?);
+        sources.push(Box::new(move || {
+            message.set_message(format!("{}: building the map", cases::building_name(log)));
+            Ok(cases::case_from_log(log)?)
+        }));
     }
     for dir in &args.case {
-        cases.push(eval_case_from_dir(dir)?);
+        sources.push(Box::new(move || Ok(cases::case_from_dir(dir)?)));
     }
-    let mut results = Vec::new();
-    // The estimated trajectory per building and method, TUM format (`stamp x y z qx qy qz qw`, as
-    // `evo` reads it): localized answers only.
-    let mut trajectories: Vec<(String, String)> = Vec::new();
-    let mut table: Vec<(String, Method, Summary, f64, f64)> = Vec::new();
-    let mut totals: std::collections::BTreeMap<String, Vec<Scored>> = Default::default();
-    for case in &cases {
-        let started = Instant::now();
-        let index = MapIndex::build(&case.grid, &config)?;
-        let index_s = started.elapsed().as_secs_f64();
-        let chosen: Vec<usize> = (0..case.queries.len())
-            .filter(|&k| (k as u64).is_multiple_of(args.every))
-            .filter(|&k| case.references[k].as_ref().is_some_and(|r| r.localizable))
-            .collect();
-        for &method in &args.methods {
-            let m = match method {
-                Method::Auto => LocalizeMethod::Auto,
-                Method::Cif => LocalizeMethod::Cif,
-                Method::Bnb => LocalizeMethod::Bnb,
-            };
-            let progress = indicatif::ProgressBar::new(chosen.len() as u64).with_style(
-                indicatif::ProgressStyle::with_template(
-                    "{msg} [{bar:30}] {pos}/{len} queries, {elapsed}",
-                )
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-            );
-            progress.set_message(format!(
-                "{} {}",
-                case.name,
-                format!("{method:?}").to_lowercase()
-            ));
-            let answers: Vec<Localization> = chosen
-                .par_iter()
-                .map(|&k| {
-                    let answer = index.localize(&case.queries[k].scan, m);
-                    progress.inc(1);
-                    answer
-                })
-                .collect();
-            progress.finish_and_clear();
-            let mut scored = Vec::new();
-            let mut fast = 0usize;
-            let mut tum = String::new();
-            for (&k, a) in chosen.iter().zip(&answers) {
-                let reference = case.references[k].as_ref().map(|r| r.map_from_laser);
-                let Some(reference) = reference else { continue };
-                let localized = (a.status == Status::Localized)
-                    .then_some(())
-                    .and(a.map_from_laser);
-                let (outcome, errors) = classify(localized.as_ref(), &reference);
-                if let Some(p) = localized {
-                    let half = heading(&p) / 2.0;
-                    tum.push_str(&format!(
-                        "{:.6} {} {} 0 0 0 {} {}\n",
-                        case.queries[k].scan.stamp_s,
-                        p.translation.x,
-                        p.translation.y,
-                        half.sin(),
-                        half.cos()
-                    ));
-                }
-                if !a.stats.fallback_ran {
-                    fast += 1;
-                }
-                let s = Scored {
-                    outcome,
-                    errors,
-                    time_ms: a.stats.total_ms,
-                };
-                scored.push(s);
-                totals.entry(format!("{method:?}")).or_default().push(s);
-                let mut line = json_line(&case.queries[k], a);
-                line["building"] = case.name.clone().into();
-                line["requested_method"] = format!("{method:?}").to_lowercase().into();
-                line["outcome"] = serde_json::to_value(outcome)?;
-                line["gt"] = serde_json::json!([
-                    reference.translation.x,
-                    reference.translation.y,
-                    heading(&reference)
-                ]);
-                line["error_m"] = errors.map(|e| e.0).into();
-                line["error_deg"] = errors.map(|e| e.1.to_degrees()).into();
-                results.push(line);
-            }
-            trajectories.push((
-                format!(
-                    "{}-{}.tum",
-                    case.name.replace(' ', "-"),
-                    format!("{method:?}").to_lowercase()
-                ),
-                tum,
-            ));
-            let fast_share = 100.0 * fast as f64 / scored.len().max(1) as f64;
-            table.push((
-                case.name.clone(),
-                method,
-                summarize(&scored),
-                fast_share,
-                index_s,
-            ));
-        }
+    if let Some((map, scans, gt)) = user_case {
+        let name = args.name.clone().unwrap_or_else(|| {
+            map.file_stem()
+                .map_or("map".into(), |s| s.to_string_lossy().into_owned())
+        });
+        sources.push(Box::new(move || {
+            Ok(cases::case_from_files(
+                &name,
+                map,
+                scans,
+                args.topic.as_deref(),
+                gt,
+                args.stamp_tolerance,
+            )?)
+        }));
     }
-    let fmt = |v: Option<f64>, scale: f64, digits: usize| {
-        v.map_or("-".into(), |v| format!("{:.*}", digits, v * scale))
-    };
-    println!(
-        "| building | method | n | correct % | wrong % | abstained % | precision | median err m / deg | p95 err m / deg | median ms | p95 ms | fast path % | index s |"
-    );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
-    let mut rows: Vec<(String, String, Summary, String, String)> = table
-        .iter()
-        .map(|(name, m, s, fast, idx)| {
-            (
-                name.clone(),
-                format!("{m:?}").to_lowercase(),
-                s.clone(),
-                format!("{fast:.0}"),
-                format!("{idx:.1}"),
-            )
-        })
-        .collect();
-    for (method, scored) in &totals {
-        rows.push((
-            "**total**".into(),
-            method.to_lowercase(),
-            summarize(scored),
-            "".into(),
-            "".into(),
-        ));
+    let mut buildings = Vec::new();
+    for source in &sources {
+        let case = source()?;
+        bar.0
+            .set_message(format!("{}: indexing the map", case.name));
+        buildings.push(run::evaluate_case(
+            case, &config, &methods, &selection, &bar,
+        )?);
     }
-    for (name, method, s, fast, idx) in &rows {
-        println!(
-            "| {name} | {method} | {} | {:.1} | {:.1} | {:.1} | {} | {} / {} | {} / {} | {} | {} | {fast} | {idx} |",
-            s.n,
-            s.correct_pct,
-            s.wrong_pct,
-            s.abstained_pct,
-            fmt(s.precision, 1.0, 3),
-            fmt(s.median_translation_m, 1.0, 3),
-            fmt(s.median_rotation_deg, 1.0, 2),
-            fmt(s.p95_translation_m, 1.0, 3),
-            fmt(s.p95_rotation_deg, 1.0, 2),
-            fmt(s.median_time_ms, 1.0, 1),
-            fmt(s.p95_time_ms, 1.0, 1),
-        );
-    }
+    bar.0.finish_and_clear();
+    print!("{}", report::results_table(&buildings));
     if let Some(out) = &args.out {
-        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        let mut text = String::new();
-        for line in &results {
-            text.push_str(&line.to_string());
-            text.push('\n');
-        }
-        std::fs::write(out.join("results.jsonl"), text)?;
-        for (name, tum) in &trajectories {
-            std::fs::write(out.join(name), tum)?;
-        }
-        let summary: Vec<_> = rows
-            .iter()
-            .map(|(name, method, s, fast, _)| serde_json::json!({"building": name, "method": method, "summary": s, "fast_path_pct": fast}))
-            .collect();
-        std::fs::write(
-            out.join("summary.json"),
-            serde_json::to_string_pretty(&summary)?,
-        )?;
+        let context = report::ReportContext {
+            command: command_line(),
+            selection,
+            threads: args.threads,
+            notes: args.note.clone(),
+        };
+        report::write_outputs(out, &buildings, &context, &[])?;
     }
     Ok(())
+}
+
+/// The command as typed, for the report to say how it was made.
+fn command_line() -> String {
+    let mut words = vec!["localize-scan".to_string()];
+    for arg in std::env::args().skip(1) {
+        if arg.is_empty() || arg.contains(|c: char| c.is_whitespace() || "'\"$`\\".contains(c)) {
+            words.push(format!("'{}'", arg.replace('\'', r"'\''")));
+        } else {
+            words.push(arg);
+        }
+    }
+    words.join(" ")
+}
+
+fn localize_method(method: Method) -> LocalizeMethod {
+    match method {
+        Method::Auto => LocalizeMethod::Auto,
+        Method::Cif => LocalizeMethod::Cif,
+        Method::Bnb => LocalizeMethod::Bnb,
+    }
 }
 
 fn run_info(args: &InfoArgs) -> Result<()> {
@@ -843,11 +750,7 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
         s.map_triangles,
         s.map_points
     );
-    let method = match args.method {
-        Method::Auto => LocalizeMethod::Auto,
-        Method::Cif => LocalizeMethod::Cif,
-        Method::Bnb => LocalizeMethod::Bnb,
-    };
+    let method = localize_method(args.method);
     // Scans are independent: localize them in parallel, print in input order.
     use rayon::prelude::*;
     let answers: Vec<Localization> = queries
@@ -865,7 +768,11 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
     }
     for (q, a) in queries.iter().zip(&answers) {
         match args.format {
-            Format::Jsonl => writeln!(out, "{}", json_line(q, a))?,
+            Format::Jsonl => writeln!(
+                out,
+                "{}",
+                cifloc::eval::output_line(q.index, q.scan.stamp_s, a)
+            )?,
             Format::Text => {
                 let (x, y, t) = a
                     .map_from_laser
@@ -906,33 +813,4 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
             .count()
     );
     Ok(())
-}
-
-/// One line of the EVAL.md output contract, plus diagnostics.
-fn json_line(query: &ScanRecord, a: &Localization) -> serde_json::Value {
-    let pose = a.map_from_laser;
-    serde_json::json!({
-        "index": query.index,
-        "stamp": query.scan.stamp_s,
-        "status": a.status.as_str(),
-        "x": pose.map(|p| p.translation.x),
-        "y": pose.map(|p| p.translation.y),
-        "theta": pose.map(|p| heading(&p)),
-        "score": a.score,
-        "time_ms": a.stats.total_ms,
-        "method": a.method.map(|m| m.as_str()),
-        "margin": a.margin,
-        "runner_up": a.runner_up.map(|r| serde_json::json!({
-            "x": r.map_from_laser.translation.x,
-            "y": r.map_from_laser.translation.y,
-            "theta": heading(&r.map_from_laser),
-            "score": r.score,
-            "method": r.method.as_str(),
-        })),
-        "best_candidate": a.best_candidate.map(|p| [p.translation.x, p.translation.y, heading(&p)]),
-        "hit_fraction": a.hit_fraction,
-        "through_wall_fraction": a.through_wall_fraction,
-        "covariance": a.covariance.map(|c| [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]]),
-        "stats": a.stats,
-    })
 }

@@ -2,16 +2,20 @@
 //!
 //! A localizable query is **correct** when the status is `localized` and the pose is within 0.30 m and
 //! 3.0 degrees of the reference, **wrong** when `localized` but farther, **abstained** otherwise.
+//!
+//! [`cases`] builds the inputs (a corrected log, a case directory, a user's files), [`run`] runs the
+//! methods over them and scores every answer, [`report`] writes what a reader and other tools read.
 
-use crate::error::{ReadError, ReadErrorKind};
-use crate::geometry::{pose2, pose_error, Pose2};
+pub mod cases;
+pub mod ground_truth;
+pub mod report;
+pub mod run;
+
+pub use ground_truth::read_reference_csv;
+
+use crate::geometry::{heading, pose_error, Pose2};
+use crate::localizer::Localization;
 use serde::Serialize;
-use std::path::Path;
-
-/// Translation tolerance of a correct answer [m].
-pub const CORRECT_TRANSLATION_M: f64 = 0.30;
-/// Rotation tolerance of a correct answer [rad] (3 degrees).
-pub const CORRECT_ROTATION_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
 
 /// One reference pose.
 #[derive(Debug, Clone, PartialEq)]
@@ -24,84 +28,40 @@ pub struct Reference {
     pub localizable: bool,
 }
 
-/// Reads a CSV with a header naming at least `index,x,y,theta` (optionally `localizable`), like
-/// `../shared/data/cases/*/gt.csv`.
-pub fn read_reference_csv(path: &Path) -> Result<Vec<Reference>, ReadError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ReadError::io(path, e))?;
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let Some((_, header)) = lines.next() else {
-        return Err(ReadError::new(path, ReadErrorKind::Empty));
-    };
-    let columns: Vec<&str> = header.split(',').map(str::trim).collect();
-    let column = |name: &'static str| {
-        columns
-            .iter()
-            .position(|c| *c == name)
-            .ok_or_else(|| ReadError::at_line(path, 1, ReadErrorKind::MissingKey(name)))
-    };
-    let (ci, cx, cy, ct) = (
-        column("index")?,
-        column("x")?,
-        column("y")?,
-        column("theta")?,
-    );
-    let cl = columns.iter().position(|c| *c == "localizable");
-    let mut out = Vec::new();
-    for (n, line) in lines {
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        let get = |i: usize| -> Result<&str, ReadError> {
-            fields.get(i).copied().ok_or_else(|| {
-                ReadError::at_line(
-                    path,
-                    n + 1,
-                    ReadErrorKind::TooFewFields {
-                        record: "CSV row".into(),
-                        expected: columns.len(),
-                        found: fields.len(),
-                    },
-                )
-            })
-        };
-        let number = |i: usize| -> Result<f64, ReadError> {
-            let text = get(i)?;
-            text.parse::<f64>().map_err(|_| {
-                ReadError::at_line(
-                    path,
-                    n + 1,
-                    ReadErrorKind::NotANumber {
-                        record: "CSV row".into(),
-                        index: i,
-                        text: text.into(),
-                    },
-                )
-            })
-        };
-        let index = number(ci)?;
-        if !(index >= 0.0 && index.fract() == 0.0) {
-            return Err(ReadError::at_line(
-                path,
-                n + 1,
-                ReadErrorKind::InvalidValue {
-                    key: "index".into(),
-                    message: format!("{index} is not a scan index"),
-                },
-            ));
-        }
-        let localizable = match cl {
-            Some(c) => number(c)? != 0.0,
-            None => true,
-        };
-        out.push(Reference {
-            index: index as usize,
-            map_from_laser: pose2(number(cx)?, number(cy)?, number(ct)?),
-            localizable,
-        });
-    }
-    Ok(out)
+/// One line of the EVAL.md output contract (`index`, `stamp`, `status`, `x`, `y`, `theta`, `score`,
+/// `time_ms`), plus the localizer's diagnostics.
+pub fn output_line(index: usize, stamp_s: f64, a: &Localization) -> serde_json::Value {
+    let pose = a.map_from_laser;
+    serde_json::json!({
+        "index": index,
+        "stamp": stamp_s,
+        "status": a.status.as_str(),
+        "x": pose.map(|p| p.translation.x),
+        "y": pose.map(|p| p.translation.y),
+        "theta": pose.map(|p| heading(&p)),
+        "score": a.score,
+        "time_ms": a.stats.total_ms,
+        "method": a.method.map(|m| m.as_str()),
+        "margin": a.margin,
+        "runner_up": a.runner_up.map(|r| serde_json::json!({
+            "x": r.map_from_laser.translation.x,
+            "y": r.map_from_laser.translation.y,
+            "theta": heading(&r.map_from_laser),
+            "score": r.score,
+            "method": r.method.as_str(),
+        })),
+        "best_candidate": a.best_candidate.map(|p| [p.translation.x, p.translation.y, heading(&p)]),
+        "hit_fraction": a.hit_fraction,
+        "through_wall_fraction": a.through_wall_fraction,
+        "covariance": a.covariance.map(|c| [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]]),
+        "stats": a.stats,
+    })
 }
+
+/// Translation tolerance of a correct answer [m].
+pub const CORRECT_TRANSLATION_M: f64 = 0.30;
+/// Rotation tolerance of a correct answer [rad] (3 degrees).
+pub const CORRECT_ROTATION_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
 
 /// The outcome of one scored query.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -226,6 +186,7 @@ pub fn summarize(scored: &[Scored]) -> Summary {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::pose2;
     use std::f64::consts::PI;
 
     #[test]
@@ -282,18 +243,6 @@ mod tests {
         assert_eq!(summary.p95_time_ms, Some(40.0));
         assert_eq!(summarize(&[]).precision, None);
     }
-
-    #[test]
-    fn reads_the_cases_reference() {
-        let path = Path::new(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../shared/data/cases/intel/gt.csv"
-        ));
-        let refs = read_reference_csv(path).unwrap();
-        assert_eq!(refs.len(), 455);
-        assert_eq!(refs.iter().filter(|r| r.localizable).count(), 292);
-        assert!((refs[0].map_from_laser.translation.x - 13.0248).abs() < 1e-9);
-    }
 }
 
 /// EVAL.md's localizable rule: at least 60 valid beams, and at least 60 % of the valid endpoints,
@@ -322,6 +271,7 @@ pub fn localizable(
 #[cfg(test)]
 mod localizable_tests {
     use super::*;
+    use crate::geometry::pose2;
     use crate::map::{Cell, OccupancyGrid, FREE, OCCUPIED};
     use crate::scan::Scan;
 
