@@ -7,9 +7,11 @@
 //! methods over them and scores every answer, [`report`] writes what a reader and other tools read.
 
 pub mod cases;
+pub mod figures;
 pub mod ground_truth;
 pub mod report;
 pub mod run;
+pub mod svg;
 
 pub use ground_truth::read_reference_csv;
 

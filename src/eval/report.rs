@@ -1,6 +1,7 @@
 //! What an evaluation writes: `results.jsonl` (one line per query and method), `summary.json`, the
 //! estimated trajectories in TUM format, and `REPORT.md` with its SVG figures.
 
+use super::figures;
 use super::output_line;
 use super::run::{totals, BuildingEval, MethodRun, Selection};
 use super::Summary;
@@ -206,9 +207,67 @@ pub fn write_outputs(
             write(&out.join(name), tum_trajectory(b, run))?;
         }
     }
+    let figures = out.join("figures");
+    std::fs::create_dir_all(&figures).map_err(|source| WriteError {
+        path: figures.clone(),
+        source,
+    })?;
+    write(
+        &figures.join(ERROR_CDF_FIGURE),
+        figures::error_cdf_figure(buildings),
+    )?;
+    write(
+        &figures.join(TIME_FIGURE),
+        figures::time_histogram_figure(buildings),
+    )?;
+    for b in buildings {
+        for run in &b.runs {
+            write(
+                &figures.join(map_figure_name(b, run)),
+                figures::map_figure(b, run),
+            )?;
+        }
+        if let Some(run) = b.runs.first() {
+            for (kind, i) in figures::pick_overlays(run) {
+                let r = &run.results[i];
+                write(
+                    &figures.join(overlay_figure_name(b, run, kind, r)),
+                    figures::overlay_figure(b, run, r),
+                )?;
+            }
+        }
+    }
     write(
         &out.join("REPORT.md"),
         report_markdown(buildings, context, extra),
+    )
+}
+
+/// The error CDF figure's file name (in `figures/`).
+pub const ERROR_CDF_FIGURE: &str = "errors-cdf.svg";
+/// The time histogram's file name (in `figures/`).
+pub const TIME_FIGURE: &str = "time-per-query.svg";
+
+/// The map figure of one building and method (in `figures/`).
+pub fn map_figure_name(building: &BuildingEval, run: &MethodRun) -> String {
+    format!(
+        "map-{}-{}.svg",
+        file_stem(&building.case.name),
+        run.method.as_str()
+    )
+}
+
+fn overlay_figure_name(
+    building: &BuildingEval,
+    run: &MethodRun,
+    kind: &str,
+    result: &super::run::QueryResult,
+) -> String {
+    format!(
+        "overlay-{}-{}-{kind}-{}.svg",
+        file_stem(&building.case.name),
+        run.method.as_str(),
+        building.case.queries[result.query].index
     )
 }
 
@@ -258,6 +317,43 @@ pub fn report_markdown(
             c.capped,
             c.chosen
         );
+    }
+    let _ = write!(
+        md,
+        "\n## Error and time\n\n![Error CDF](figures/{ERROR_CDF_FIGURE})\n\n![Time per query](figures/{TIME_FIGURE})\n"
+    );
+    md.push_str("\n## Per building\n\nEach map shows every query run at its true pose (dot and heading tick), coloured by outcome; a red line joins a wrong answer's true pose to where it was placed (white dot). Hover a mark for its index, status, error, score and time. The overlays show one query's scan endpoints on the map at the true pose (green) and at the answer or best pose, and at the runner-up when there is one; the correct one shown is the lowest-scoring correct answer, the wrong one the highest-scoring wrong answer, the ambiguous one the one with the smallest margin.\n");
+    for b in buildings {
+        let _ = writeln!(md, "\n### {}\n", b.case.name);
+        if let Some(first) = b.runs.first() {
+            let _ = writeln!(
+                md,
+                "![{} {}](figures/{})\n",
+                b.case.name,
+                first.method.as_str(),
+                map_figure_name(b, first)
+            );
+            let others: Vec<String> = b.runs[1..]
+                .iter()
+                .map(|r| format!("[{}](figures/{})", r.method.as_str(), map_figure_name(b, r)))
+                .collect();
+            if !others.is_empty() {
+                let _ = writeln!(
+                    md,
+                    "The same map for the other methods: {}.\n",
+                    others.join(", ")
+                );
+            }
+            for (kind, i) in figures::pick_overlays(first) {
+                let r = &first.results[i];
+                let _ = writeln!(
+                    md,
+                    "![{kind} query {}](figures/{})\n",
+                    b.case.queries[r.query].index,
+                    overlay_figure_name(b, first, kind, r)
+                );
+            }
+        }
     }
     for section in extra {
         let _ = write!(

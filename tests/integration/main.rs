@@ -7,6 +7,7 @@ mod carmen;
 mod cif;
 mod cli;
 mod common;
+mod eval;
 mod localizer;
 mod map_server;
 mod rosbag;
