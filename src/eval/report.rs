@@ -280,7 +280,7 @@ pub fn report_markdown(
     let mut md = String::from("# cifloc evaluation report\n\n");
     let _ = writeln!(
         md,
-        "Regenerate with (from the repository root, beside `../shared/data`):\n\n```sh\n{}\n```\n",
+        "Regenerate with this command, from the repository root beside `../shared/data` (`localize-scan` is `cargo run --release --` in a clone):\n\n```sh\n{}\n```\n",
         context.command
     );
     let _ = write!(

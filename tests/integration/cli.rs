@@ -171,7 +171,38 @@ fn bad_inputs_name_the_file_and_exit_nonzero() {
     let short_log = dir.path().join("short.clf");
     std::fs::write(&short_log, "FLASER 180 1.0 2.0\n").unwrap();
     let bag = shared_data().join("rosbag2/intel_ros2");
+    let bad_tum = dir.path().join("gt.tum");
+    std::fs::write(
+        &bad_tum,
+        "# stamp x y z qx qy qz qw\n1379.37 1 2 0 0 0 0 1\n1381.16 1 2 0\n",
+    )
+    .unwrap();
+    let user_case = |gt: &std::path::Path| -> Vec<String> {
+        [
+            "eval",
+            "--map",
+            "maps/intel.yaml",
+            "--scans",
+            "scans/intel-queries.clf",
+            "--gt",
+            &gt.display().to_string(),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
     let cases: Vec<(Vec<String>, &str)> = vec![
+        (
+            user_case(&bad_tum),
+            "gt.tum, line 3: invalid `TUM pose`: expected 8 values `stamp x y z qx qy qz qw`, got 4",
+        ),
+        (
+            user_case(std::path::Path::new("/no/such/gt.csv")),
+            "/no/such/gt.csv: no such file or directory",
+        ),
+        (
+            vec!["eval".into(), "--map".into(), "maps/intel.yaml".into()],
+            "needs all three of --map MAP.yaml, --scans QUERIES and --gt",
+        ),
         (
             vec![
                 "--map".into(),
