@@ -322,7 +322,7 @@ pub fn report_markdown(
         md,
         "\n## Error and time\n\n![Error CDF](figures/{ERROR_CDF_FIGURE})\n\n![Time per query](figures/{TIME_FIGURE})\n"
     );
-    md.push_str("\n## Per building\n\nEach map shows every query run at its true pose (dot and heading tick), coloured by outcome; a red line joins a wrong answer's true pose to where it was placed (white dot). Hover a mark for its index, status, error, score and time. The overlays show one query's scan endpoints on the map at the true pose (green) and at the answer or best pose, and at the runner-up when there is one; the correct one shown is the lowest-scoring correct answer, the wrong one the highest-scoring wrong answer, the ambiguous one the one with the smallest margin.\n");
+    md.push_str("\n## Per building\n\nEach map shows every query run at its true pose (dot and heading tick), coloured by outcome; a red line joins a wrong answer's true pose to where it was placed (white dot). Hover a mark for its index, status, error, score and time. The overlays show one query's scan endpoints on the map at the true pose (green) and at the answer or best pose, and at the runner-up when there is one (where the answer is right, its dots hide the green ones); the correct one shown is the lowest-scoring correct answer, the wrong one the highest-scoring wrong answer, the ambiguous one the one with the smallest margin.\n");
     for b in buildings {
         let _ = writeln!(md, "\n### {}\n", b.case.name);
         if let Some(first) = b.runs.first() {
