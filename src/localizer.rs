@@ -35,6 +35,9 @@ pub struct LayeringConfig {
     /// The fallback's initial bound is the fast path's best pose scored by branch and bound, times this
     /// (0 disables the seed).
     pub bnb_bound_factor: f64,
+    /// A near-tie (margin below `verify.min_margin`) is still `localized` when its margin reaches this
+    /// and both paths reached the best pose but not the runner-up.
+    pub agreed_min_margin: f64,
 }
 
 impl Default for LayeringConfig {
@@ -46,6 +49,9 @@ impl Default for LayeringConfig {
             accept_margin: 0.25,
             min_valid_beams: 20,
             bnb_bound_factor: 0.75,
+            // Every 5th localizable query of the five corrected logs and the two cases: 79.9 -> 81.3 %
+            // correct, 1.2 -> 1.6 % wrong; confirmed on every 7th without those (78.3 -> 80.4 %, 1.5 -> 1.8 %).
+            agreed_min_margin: 0.02,
         }
     }
 }
@@ -203,6 +209,8 @@ pub struct Localization {
     pub hit_fraction: Option<f64>,
     /// Share of beams through walls at the best pose.
     pub through_wall_fraction: Option<f64>,
+    /// Whether both paths (CIF and branch and bound) reached the best pose.
+    pub paths_agree: bool,
     /// ICP covariance of (x, y, theta) at the best pose.
     pub covariance: Option<Matrix3<f64>>,
     /// Counts and timings.
@@ -394,13 +402,43 @@ impl MapIndex {
         }
     }
 
-    /// The decision over verified candidates (indices into `candidates`).
+    /// The decision over verified candidates (indices into `candidates`): the verifier's, except that a
+    /// near-tie is `localized` when the two paths agree on the best pose and not on the runner-up. Two
+    /// independent searches (keypoint matching and exhaustive correlation) converging after ICP are
+    /// evidence the scores alone lack. In the near-ties (margin < 0.08) of every 5th query of the shared
+    /// buildings where one of best and runner-up was right, only the right one was agreed 16 times and
+    /// only the wrong one 3 times (every 7th query: 11 and 1).
     fn decide(&self, candidates: &[Candidate]) -> Decision {
         let scored: Vec<(Pose2, PoseScore)> = candidates
             .iter()
             .map(|c| (c.map_from_laser, c.score))
             .collect();
-        self.verifier.decide(&scored)
+        let mut decision = self.verifier.decide(&scored);
+        if let (Status::Ambiguous, Some(best), Some(runner)) =
+            (decision.status, decision.best, decision.runner_up)
+        {
+            let margin = candidates[best].score.score - candidates[runner].score.score;
+            if margin >= self.layering.agreed_min_margin
+                && self.paths_agree(candidates, best)
+                && !self.paths_agree(candidates, runner)
+            {
+                decision.status = Status::Localized;
+            }
+        }
+        decision
+    }
+
+    /// Whether candidates of both paths reached candidate `i`'s pose (are not distinct from it).
+    fn paths_agree(&self, candidates: &[Candidate], i: usize) -> bool {
+        let reached_by = |method| {
+            candidates.iter().any(|c| {
+                c.method == method
+                    && !self
+                        .verifier
+                        .distinct(&c.map_from_laser, &candidates[i].map_from_laser)
+            })
+        };
+        reached_by(PathName::Cif) && reached_by(PathName::Bnb)
     }
 
     /// Whether the fast path's best verified candidate is good enough to skip the fallback.
@@ -437,6 +475,9 @@ impl MapIndex {
             runner_up,
             hit_fraction: best.map(|c| c.score.hit_fraction),
             through_wall_fraction: best.map(|c| c.score.through_wall_fraction),
+            paths_agree: decision
+                .best
+                .is_some_and(|i| self.paths_agree(candidates, i)),
             covariance: best.and_then(|c| c.covariance),
             stats,
         }
@@ -445,4 +486,79 @@ impl MapIndex {
 
 fn elapsed_ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose2;
+    use crate::map::{Cell, FREE, OCCUPIED, UNKNOWN};
+
+    /// An empty 6 x 4 m room: the map side only needs to exist, the candidates are made by hand.
+    fn index() -> MapIndex {
+        let mut grid =
+            OccupancyGrid::filled(130, 90, 0.05, pose2(-0.5, -0.5, 0.0), UNKNOWN).unwrap();
+        for row in 0..90 {
+            for col in 0..130 {
+                let p = grid.cell_center(Cell { col, row });
+                let inside = (0.0..=6.0).contains(&p.x) && (0.0..=4.0).contains(&p.y);
+                let wall = inside && (p.x < 0.05 || p.x > 5.95 || p.y < 0.05 || p.y > 3.95);
+                if wall {
+                    grid.set(Cell { col, row }, OCCUPIED);
+                } else if inside {
+                    grid.set(Cell { col, row }, FREE);
+                }
+            }
+        }
+        MapIndex::build(&grid, &LocalizerConfig::default()).unwrap()
+    }
+
+    fn candidate(x: f64, score: f64, method: PathName) -> Candidate {
+        Candidate {
+            map_from_laser: pose2(x, 2.0, 0.0),
+            score: PoseScore {
+                hit_fraction: score,
+                through_wall_fraction: 0.0,
+                laser_in_free_space: true,
+                score,
+            },
+            method,
+            covariance: None,
+        }
+    }
+
+    #[test]
+    fn a_near_tie_is_localized_only_when_both_paths_agree_on_the_best_alone() {
+        let index = index();
+        let (cif, bnb) = (PathName::Cif, PathName::Bnb);
+        // 0.05 apart: below min_margin (0.08), above agreed_min_margin (0.02).
+        let status = |candidates: &[Candidate]| index.decide(candidates).status;
+        let agreed_best = [
+            candidate(1.0, 0.90, bnb),
+            candidate(1.05, 0.88, cif),
+            candidate(4.0, 0.85, bnb),
+        ];
+        assert_eq!(status(&agreed_best), Status::Localized);
+        let both_agreed = [
+            candidate(1.0, 0.90, bnb),
+            candidate(1.05, 0.88, cif),
+            candidate(4.0, 0.85, bnb),
+            candidate(4.1, 0.80, cif),
+        ];
+        assert_eq!(status(&both_agreed), Status::Ambiguous);
+        let one_path = [candidate(1.0, 0.90, bnb), candidate(4.0, 0.85, bnb)];
+        assert_eq!(status(&one_path), Status::Ambiguous);
+        let too_close = [
+            candidate(1.0, 0.90, bnb),
+            candidate(1.05, 0.88, cif),
+            candidate(4.0, 0.89, bnb),
+        ];
+        assert_eq!(status(&too_close), Status::Ambiguous);
+        // A clear margin needs no agreement, and the answer says whether there was one.
+        let clear = [candidate(1.0, 0.90, bnb), candidate(4.0, 0.60, cif)];
+        assert_eq!(status(&clear), Status::Localized);
+        let answer = index.answer(&agreed_best, LocalizeStats::default());
+        assert!(answer.paths_agree);
+        assert!(!index.answer(&clear, LocalizeStats::default()).paths_agree);
+    }
 }

@@ -932,6 +932,7 @@ fn json_line(query: &ScanRecord, a: &Localization) -> serde_json::Value {
         "best_candidate": a.best_candidate.map(|p| [p.translation.x, p.translation.y, heading(&p)]),
         "hit_fraction": a.hit_fraction,
         "through_wall_fraction": a.through_wall_fraction,
+        "paths_agree": a.paths_agree,
         "covariance": a.covariance.map(|c| [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]]),
         "stats": a.stats,
     })
