@@ -56,6 +56,7 @@ pub fn output_line(index: usize, stamp_s: f64, a: &Localization) -> serde_json::
         "best_candidate": a.best_candidate.map(|p| [p.translation.x, p.translation.y, heading(&p)]),
         "hit_fraction": a.hit_fraction,
         "through_wall_fraction": a.through_wall_fraction,
+        "paths_agree": a.paths_agree,
         "covariance": a.covariance.map(|c| [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]]),
         "stats": a.stats,
     })
