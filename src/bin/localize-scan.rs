@@ -141,6 +141,19 @@ struct EvalArgs {
     /// Localizer settings (TOML), as for the main command.
     #[arg(long, value_name = "FILE.toml")]
     config: Option<PathBuf>,
+    /// Also compare with MCL (EVAL.md "Comparing with MCL") from this many time-to-fix starts per
+    /// building, as `mcl-compare` does; 0: no comparison.
+    #[arg(long, default_value_t = 0)]
+    mcl_starts: usize,
+    /// Scans one MCL time-to-fix run may take before it counts as "no fix".
+    #[arg(long, default_value_t = 300)]
+    mcl_max_scans: usize,
+    /// MCL's single-scan part runs on about this many localizable queries per building, spread evenly.
+    #[arg(long, default_value_t = 30)]
+    mcl_queries: usize,
+    /// MCL settings (TOML, fields of `MclConfig`).
+    #[arg(long, value_name = "FILE.toml")]
+    mcl_config: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -502,15 +515,19 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
     // Cases are built and evaluated one at a time, so only one map and its index are held at once
     // beside the results.
     let mut sources: Vec<Box<dyn Fn() -> Result<EvalCase>>> = Vec::new();
+    // Per source, the file MCL's odometry comes from and whether it is a corrected log.
+    let mut odometry_sources: Vec<(PathBuf, bool)> = Vec::new();
     let message = &bar.0;
     for log in &logs {
         sources.push(Box::new(move || {
             message.set_message(format!("{}: building the map", cases::building_name(log)));
             Ok(cases::case_from_log(log)?)
         }));
+        odometry_sources.push((log.clone(), true));
     }
     for dir in &args.case {
         sources.push(Box::new(move || Ok(cases::case_from_dir(dir)?)));
+        odometry_sources.push((case_queries_path(dir), false));
     }
     if let Some((map, scans, gt)) = user_case {
         let name = args.name.clone().unwrap_or_else(|| {
@@ -527,18 +544,57 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
                 args.stamp_tolerance,
             )?)
         }));
+        odometry_sources.push((scans.clone(), false));
     }
+    let mcl_config = load_mcl_config(args.mcl_config.as_deref())?;
     let mut buildings = Vec::new();
-    for source in &sources {
+    let mut comparisons = Vec::new();
+    for (source, (odometry_path, is_log)) in sources.iter().zip(&odometry_sources) {
         let case = source()?;
         bar.0
             .set_message(format!("{}: indexing the map", case.name));
-        buildings.push(run::evaluate_case(
-            case, &config, &methods, &selection, &bar,
-        )?);
+        let building = run::evaluate_case(case, &config, &methods, &selection, &bar)?;
+        if args.mcl_starts > 0 {
+            bar.0
+                .set_message(format!("{}: comparing with MCL", building.case.name));
+            let mut case = building.case.clone();
+            let localizable = case
+                .references
+                .iter()
+                .flatten()
+                .filter(|r| r.localizable)
+                .count();
+            let compare_config = cifloc::eval::mcl_compare::CompareConfig {
+                starts: args.mcl_starts,
+                max_scans_per_start: args.mcl_max_scans,
+                every: localizable.div_ceil(args.mcl_queries.max(1)).max(1),
+                ..Default::default()
+            };
+            attach_case_odometry(&mut case, odometry_path, *is_log)?;
+            let index = MapIndex::build(&case.grid, &config)?;
+            let map = MclMap::new(&case.grid, &mcl_config).context("preparing the map for MCL")?;
+            comparisons.push(cifloc::eval::mcl_compare::compare(
+                &case.name,
+                &map,
+                &index,
+                &case.queries,
+                &case.references,
+                &compare_config,
+            ));
+        }
+        buildings.push(building);
     }
     bar.0.finish_and_clear();
     print!("{}", report::results_table(&buildings));
+    let mut sections = Vec::new();
+    if !comparisons.is_empty() {
+        let table = cifloc::eval::mcl_compare::markdown_table(&comparisons);
+        print!("{table}");
+        sections.push(report::ReportSection {
+            title: "Against Monte Carlo Localization".into(),
+            markdown: mcl_section_text(&mcl_config, args, &table),
+        });
+    }
     if let Some(out) = &args.out {
         let context = report::ReportContext {
             command: command_line(),
@@ -546,9 +602,47 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
             threads: args.threads,
             notes: args.note.clone(),
         };
-        report::write_outputs(out, &buildings, &context, &[])?;
+        report::write_outputs(out, &buildings, &context, &sections)?;
     }
     Ok(())
+}
+
+/// The report's MCL section: the settings, how to read the table, and the table.
+fn mcl_section_text(config: &MclConfig, args: &EvalArgs, table: &str) -> String {
+    format!(
+        "EVAL.md's baseline: Monte Carlo Localization (src/mcl.rs, as in Probabilistic Robotics and AMCL) \
+started with {particles} particles spread uniformly over the map's free cells, odometry motion model \
+(alpha {a1}/{a2}/{a3}/{a4}), likelihood-field sensor model ({beams} beams, sigma_hit {sigma} m, product of \
+beam likelihoods tempered by the exponent {exponent}), low-variance resampling when N_eff < {neff} N, \
+updates after {dist} m or {rot:.0} deg of motion, fed the query scans in order with the log's raw odometry \
+(ODOM lines matched by stamp, or by file order where the stamps repeat). `localized` when the main \
+cluster's spread is within {sxy} m and {sth:.2} rad.\n\n\
+- **single scan**: one update on one query with zero motion, from a fresh uniform filter, on about \
+{queries} localizable queries per building, scored by EVAL.md's rules; the localizer's correct rate and \
+time are measured on the same queries in the same run.\n\
+- **time to fix**: from {starts} starts per building spread over the queries, the scans and the filter's \
+computation time until the estimate is within 0.30 m / 3.0 deg and stays so for 5 scans (at most \
+{max_scans} scans per start); the log time is the robot's driving time to the fix (0 where the stamps \
+repeat). The ratio divides MCL's computation to a fix by the localizer's median time per query: MCL's \
+updates are cheap, but it needs the robot to drive (and 5000 particles fail on some starts; more \
+particles fix more, see `MclConfig`).\n\n{table}",
+        particles = config.particles,
+        a1 = config.alpha1,
+        a2 = config.alpha2,
+        a3 = config.alpha3,
+        a4 = config.alpha4,
+        beams = config.max_beams,
+        sigma = config.sigma_hit_m,
+        exponent = config.likelihood_exponent,
+        neff = config.resample_neff_ratio,
+        dist = config.update_min_translation_m,
+        rot = config.update_min_rotation_rad.to_degrees(),
+        sxy = config.converged_xy_m,
+        sth = config.converged_theta_rad,
+        queries = args.mcl_queries,
+        starts = args.mcl_starts,
+        max_scans = args.mcl_max_scans,
+    )
 }
 
 /// The command as typed, for the report to say how it was made.
@@ -1109,12 +1203,7 @@ fn run_mcl_compare(args: &MclCompareArgs) -> Result<()> {
         sources.push((log.clone(), log.clone(), true));
     }
     for dir in &args.case {
-        let queries = if dir.join("queries.clf").exists() {
-            dir.join("queries.clf")
-        } else {
-            dir.join("queries_ros2")
-        };
-        sources.push((dir.clone(), queries, false));
+        sources.push((dir.clone(), case_queries_path(dir), false));
     }
     let mut comparisons = Vec::new();
     for (source, odometry_path, is_log) in &sources {
@@ -1124,31 +1213,7 @@ fn run_mcl_compare(args: &MclCompareArgs) -> Result<()> {
         } else {
             cifloc::eval::cases::case_from_dir(source)?
         };
-        let track = OdometryTrack::new(io::read_odometry(odometry_path, None)?);
-        let mut attached = mcl_compare::attach_odometry(&mut case.queries, &track);
-        if *is_log && stamps_are_coarse(&case.queries) {
-            // Stamps that cannot order readings (csail, infinite-corridor): the last ODOM line
-            // before each scan in the file. The queries are the log's second half.
-            let by_order = io::carmen::odometry_before_each_scan(odometry_path)?;
-            let first_query = by_order.len() - case.queries.len();
-            for (q, pose) in case.queries.iter_mut().zip(&by_order[first_query..]) {
-                q.odom_pose = *pose;
-            }
-            attached = case
-                .queries
-                .iter()
-                .filter(|q| q.odom_pose.is_some())
-                .count();
-            eprintln!(
-                "{}: stamps repeat, so odometry is matched to scans by file order",
-                case.name
-            );
-        } else if stamps_are_coarse(&case.queries) {
-            eprintln!(
-                "{}: warning: most scans repeat the previous scan's stamp; odometry matched by time cannot move between them (MCL then sees no motion)",
-                case.name
-            );
-        }
+        let attached = attach_case_odometry(&mut case, odometry_path, *is_log)?;
         let index = MapIndex::build(&case.grid, &localizer_config)?;
         let map = MclMap::new(&case.grid, &mcl_config).context("preparing the map for MCL")?;
         let prepared_s = started.elapsed().as_secs_f64();
@@ -1183,6 +1248,48 @@ fn run_mcl_compare(args: &MclCompareArgs) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// Sets the queries' `odom_pose` for MCL from the file the odometry comes from (a log's raw ODOM
+/// lines, or a case's query file); returns how many queries got one.
+fn attach_case_odometry(case: &mut EvalCase, odometry_path: &Path, is_log: bool) -> Result<usize> {
+    use cifloc::eval::mcl_compare;
+    let track = OdometryTrack::new(io::read_odometry(odometry_path, None)?);
+    let mut attached = mcl_compare::attach_odometry(&mut case.queries, &track);
+    if is_log && stamps_are_coarse(&case.queries) {
+        // Stamps that cannot order readings (csail, infinite-corridor): the last ODOM line
+        // before each scan in the file. The queries are the log's second half.
+        let by_order = io::carmen::odometry_before_each_scan(odometry_path)?;
+        let first_query = by_order.len() - case.queries.len();
+        for (q, pose) in case.queries.iter_mut().zip(&by_order[first_query..]) {
+            q.odom_pose = *pose;
+        }
+        attached = case
+            .queries
+            .iter()
+            .filter(|q| q.odom_pose.is_some())
+            .count();
+        eprintln!(
+            "{}: stamps repeat, so odometry is matched to scans by file order",
+            case.name
+        );
+    } else if stamps_are_coarse(&case.queries) {
+        eprintln!(
+                "{}: warning: most scans repeat the previous scan's stamp; odometry matched by time cannot move between them (MCL then sees no motion)",
+                case.name
+            );
+    }
+    Ok(attached)
+}
+
+/// The file a case's MCL odometry comes from: a corrected log itself (its raw ODOM lines; the FLASER
+/// odometry fields hold the corrected poses), or a case's query file.
+fn case_queries_path(dir: &Path) -> PathBuf {
+    if dir.join("queries.clf").exists() {
+        dir.join("queries.clf")
+    } else {
+        dir.join("queries_ros2")
+    }
 }
 
 /// Whether the scans' stamps are too coarse to match odometry by time (more than a tenth of the scans
