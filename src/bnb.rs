@@ -64,7 +64,7 @@ pub struct BnbConfig {
     /// Heading step [rad]; `None` derives it from the scan like Cartographer,
     /// `acos(1 - res^2 / (2 r^2))` with `r` the 90th-percentile range of the points used (the step
     /// that moves a point at range `r` by one cell), clamped to
-    /// `[angular_step_min_rad, angular_step_max_rad]`. Default 1 deg (fixed).
+    /// `[angular_step_min_rad, angular_step_max_rad]`. Default 2 deg (fixed).
     pub angular_step_rad: Option<f64>,
     /// Smallest derived heading step [rad]; bounds the work for long-range scans. Default 0.2 deg.
     pub angular_step_min_rad: f64,
@@ -124,11 +124,13 @@ impl Default for BnbConfig {
     fn default() -> Self {
         Self {
             linear_window_m: None,
-            // ICP refines every candidate, so a fixed 1 degree step is enough: on every 3rd localizable
-            // query of the two cases it kept the accuracy of the derived step clamped to 0.2..1 degree
-            // (intel 93.1 vs 92.1 % right, aces 72.2 vs 72.2 %) at 2.5x less time on ACES (median 487
-            // vs 1204 ms, one thread); a 1..2 degree clamp lost a query on each.
-            angular_step_rad: Some(1.0_f64.to_radians()),
+            // ICP refines every candidate, so a fixed step is enough. 1 degree kept the accuracy of the
+            // derived step clamped to 0.2..1 degree at 2.5x less time on ACES (every 3rd localizable
+            // query of the two cases). 2 degrees, measured in `auto` on the report's 421 queries (two
+            // workers, one run each): 81.9 % right / 1.9 % wrong, the same as 1 degree, at 0.61x the
+            // median and 0.55x the 95th-percentile time per query; 3 degrees: 81.5 / 2.1 %, 0.47x. On
+            // every 7th query instead (203): 83.7 / 3.0 % against 83.3 / 3.0 % for 1 degree.
+            angular_step_rad: Some(2.0_f64.to_radians()),
             angular_step_min_rad: 0.2_f64.to_radians(),
             angular_step_max_rad: 1.0_f64.to_radians(),
             branch_and_bound_depth: 6,

@@ -33,6 +33,15 @@ pub struct VerifyConfig {
     pub min_score: f64,
     /// The best must beat the best distinct runner-up by this much to be `localized`.
     pub min_margin: f64,
+    /// A best below `min_score` is still `localized` when its score reaches this, its hit fraction
+    /// reaches `weak_min_hit_fraction` and it beats the runner-up by `weak_min_margin`: most endpoints
+    /// on walls and nothing else close means the beams through walls that pulled the score down are the
+    /// map's fault (a door closed while it was built, a person in it), not the pose's.
+    pub weak_min_score: f64,
+    /// See `weak_min_score`.
+    pub weak_min_hit_fraction: f64,
+    /// See `weak_min_score`.
+    pub weak_min_margin: f64,
     /// Two poses farther apart than this are distinct hypotheses [m].
     pub distinct_distance_m: f64,
     /// Or whose headings differ by more than this [rad].
@@ -52,6 +61,12 @@ impl Default for VerifyConfig {
             // wrong answers at 1.1 % (0.06: 2.5 %, 0.10: 0.9 % with 2.5 points fewer right ones).
             min_score: 0.45,
             min_margin: 0.08,
+            // In the committed report's queries, 12 `auto` answers of 420 (14 of `cif`, 17 of `bnb`)
+            // were not_found with the right pose as the best candidate and cleared these bars; none
+            // with a wrong one did (a weak margin of 0.2 would have let one through).
+            weak_min_score: 0.25,
+            weak_min_hit_fraction: 0.6,
+            weak_min_margin: 0.25,
             distinct_distance_m: 0.5,
             distinct_angle_rad: 10f64.to_radians(),
         }
@@ -69,6 +84,9 @@ impl VerifyConfig {
             ("min_clearance_m", self.min_clearance_m),
             ("min_score", self.min_score),
             ("min_margin", self.min_margin),
+            ("weak_min_score", self.weak_min_score),
+            ("weak_min_hit_fraction", self.weak_min_hit_fraction),
+            ("weak_min_margin", self.weak_min_margin),
             ("distinct_distance_m", self.distinct_distance_m),
             ("distinct_angle_rad", self.distinct_angle_rad),
         ];
@@ -228,9 +246,18 @@ impl Verifier {
             .find(|&i| self.distinct(&scored[i].0, &scored[best].0));
         let best_score = scored[best].1.score;
         let runner_score = runner_up.map_or(0.0, |i| scored[i].1.score);
-        let status = if best_score < self.config.min_score {
-            Status::NotFound
-        } else if best_score - runner_score < self.config.min_margin {
+        let c = &self.config;
+        let margin = best_score - runner_score;
+        let weak_but_clear = best_score >= c.weak_min_score
+            && scored[best].1.hit_fraction >= c.weak_min_hit_fraction
+            && margin >= c.weak_min_margin;
+        let status = if best_score < c.min_score {
+            if weak_but_clear {
+                Status::Localized
+            } else {
+                Status::NotFound
+            }
+        } else if margin < c.min_margin {
             Status::Ambiguous
         } else {
             Status::Localized
@@ -400,6 +427,22 @@ mod tests {
             (Status::Ambiguous, Some(1), Some(0))
         );
         let d = verifier.decide(&[(a, s(0.3))]);
+        assert_eq!(d.status, Status::NotFound);
+        // Below min_score but with most endpoints on walls and nothing close: localized.
+        let weak = |score: f64, hit_fraction: f64| PoseScore {
+            hit_fraction,
+            through_wall_fraction: (hit_fraction - score) / 2.0,
+            laser_in_free_space: true,
+            score,
+        };
+        let d = verifier.decide(&[(a, weak(0.35, 0.75)), (far, weak(0.05, 0.4))]);
+        assert_eq!((d.status, d.best), (Status::Localized, Some(0)));
+        // ... not with a runner-up within the weak margin, few hits, or a very low score.
+        let d = verifier.decide(&[(a, weak(0.35, 0.75)), (far, weak(0.2, 0.5))]);
+        assert_eq!(d.status, Status::NotFound);
+        let d = verifier.decide(&[(a, weak(0.35, 0.5))]);
+        assert_eq!(d.status, Status::NotFound);
+        let d = verifier.decide(&[(a, weak(0.2, 0.9))]);
         assert_eq!(d.status, Status::NotFound);
         assert_eq!(verifier.decide(&[]).status, Status::NotFound);
     }

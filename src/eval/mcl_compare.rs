@@ -76,7 +76,7 @@ pub struct FixRun {
     pub localized_correct: Option<bool>,
     /// Translation [m] and rotation [deg] error of the estimate after the last scan fed.
     pub final_error: Option<(f64, f64)>,
-    /// Median filter update time of the run [ms].
+    /// Median time of the run's filter updates that ran (moved enough) [ms].
     pub median_update_ms: Option<f64>,
 }
 
@@ -347,7 +347,10 @@ fn fix_run(
         };
         let update = mcl.update(motion, &queries[k].scan);
         elapsed_s += update.elapsed_ms * 1e-3;
-        update_ms.push(update.elapsed_ms);
+        // Skipped updates (too little motion) cost microseconds and would hide the filter's cost.
+        if update.updated {
+            update_ms.push(update.elapsed_ms);
+        }
         run.scans_run = k - start + 1;
         let estimate = mcl.estimate();
         let reference = references.get(k).and_then(|r| r.as_ref());
