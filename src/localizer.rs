@@ -28,8 +28,11 @@ pub struct LayeringConfig {
     pub max_bnb_candidates: usize,
     /// In `auto`, the fast path answers alone only when its best verified score reaches this ...
     pub accept_score: f64,
-    /// ... and beats the best distinct runner-up by this much.
+    /// ... and beats the best distinct runner-up by this much ...
     pub accept_margin: f64,
+    /// ... and the scan has at least this many keypoints: a pose from one keypoint pair or triangle
+    /// has no other keypoints to contradict it.
+    pub accept_min_keypoints: usize,
     /// Scans with fewer valid beams are `not_found` at once.
     pub min_valid_beams: usize,
     /// The fallback's initial bound is the fast path's best pose scored by branch and bound, times this
@@ -47,6 +50,10 @@ impl Default for LayeringConfig {
             max_bnb_candidates: 8,
             accept_score: 0.8,
             accept_margin: 0.25,
+            // Of the fast path's own answers in two runs of the report's queries (421 + every 7th,
+            // 203), those from scans with 2-3 keypoints were 2 right and 2 wrong (180-degree flips);
+            // with 4 or more, 184 right and 1 wrong.
+            accept_min_keypoints: 4,
             min_valid_beams: 20,
             bnb_bound_factor: 0.75,
             // Every 5th localizable query of the five corrected logs and the two cases: 79.9 -> 81.3 %
@@ -352,7 +359,7 @@ impl MapIndex {
                 &mut candidates,
             );
             stats.refine_ms += elapsed_ms(t);
-            if method == Method::Cif || self.confident(&candidates) {
+            if method == Method::Cif || self.confident(&candidates, stats.keypoints) {
                 stats.verified = candidates.len();
                 stats.total_ms = elapsed_ms(started);
                 return self.answer(&candidates, stats);
@@ -460,7 +467,10 @@ impl MapIndex {
     }
 
     /// Whether the fast path's best verified candidate is good enough to skip the fallback.
-    fn confident(&self, candidates: &[Candidate]) -> bool {
+    fn confident(&self, candidates: &[Candidate], scan_keypoints: usize) -> bool {
+        if scan_keypoints < self.layering.accept_min_keypoints {
+            return false;
+        }
         let decision = self.decide(candidates);
         let Some(best) = decision.best else {
             return false;
@@ -575,6 +585,10 @@ mod tests {
         // A clear margin needs no agreement, and the answer says whether there was one.
         let clear = [candidate(1.0, 0.90, bnb), candidate(4.0, 0.60, cif)];
         assert_eq!(status(&clear), Status::Localized);
+        // The fast path answers alone only from scans with enough keypoints to contradict it.
+        let strong = [candidate(1.0, 0.95, cif), candidate(4.0, 0.30, cif)];
+        assert!(index.confident(&strong, 8));
+        assert!(!index.confident(&strong, 3));
         let answer = index.answer(&agreed_best, LocalizeStats::default());
         assert!(answer.paths_agree);
         assert!(!index.answer(&clear, LocalizeStats::default()).paths_agree);
