@@ -36,7 +36,8 @@ pub struct LayeringConfig {
     /// Scans with fewer valid beams are `not_found` at once.
     pub min_valid_beams: usize,
     /// The fallback's initial bound is the fast path's best pose scored by branch and bound, times this
-    /// (0 disables the seed).
+    /// (0 disables the seed). At 1 the fallback looks only for poses at least as good, in its own
+    /// score, as the fast path's best; the runner-ups it then no longer finds are the fast path's.
     pub bnb_bound_factor: f64,
     /// A near-tie (margin below `verify.min_margin`) is still `localized` when its margin reaches this
     /// and both paths reached the best pose but not the runner-up.
@@ -55,7 +56,12 @@ impl Default for LayeringConfig {
             // with 4 or more, 184 right and 1 wrong.
             accept_min_keypoints: 4,
             min_valid_beams: 20,
-            bnb_bound_factor: 0.75,
+            // 1.0 against 0.75, `auto`, two workers: the report's 421 queries 84.8 % right / 1.4 % wrong
+            // against 81.9 / 1.7 at 0.62x the median time; every 7th query (203) 86.7 / 2.5 against
+            // 83.7 / 3.0 at 0.68x; every 5th (566) 84.5 / 1.9 for both at 0.67x (0.9 lay between).
+            // The bnb runner-ups it no longer returns had made right answers ambiguous more often than
+            // they had stopped wrong ones.
+            bnb_bound_factor: 1.0,
             // Every 5th localizable query of the five corrected logs and the two cases: 79.9 -> 81.3 %
             // correct, 1.2 -> 1.6 % wrong; confirmed on every 7th without those (78.3 -> 80.4 %, 1.5 -> 1.8 %).
             agreed_min_margin: 0.02,
@@ -369,9 +375,9 @@ impl MapIndex {
         }
         stats.fallback_ran = true;
         let t = Instant::now();
-        // Seed the bound with the fast path's best, in the search's own score, scaled like the search's
-        // relative floor (`min_relative_score`): it prunes from the start yet keeps the runner-ups the
-        // decision needs.
+        // Seed the bound with the fast path's best, in the search's own score (times
+        // `bnb_bound_factor`): the search prunes from the start and returns only poses that compete
+        // with the fast path's best; the fast path's own candidates stay in the decision.
         let bound = candidates
             .iter()
             .map(|c| c.score.score)
