@@ -61,9 +61,10 @@ impl Default for VerifyConfig {
             // wrong answers at 1.1 % (0.06: 2.5 %, 0.10: 0.9 % with 2.5 points fewer right ones).
             min_score: 0.45,
             min_margin: 0.08,
-            // In the committed report's queries, 12 `auto` answers of 420 (14 of `cif`, 17 of `bnb`)
-            // were not_found with the right pose as the best candidate and cleared these bars; none
-            // with a wrong one did (a weak margin of 0.2 would have let one through).
+            // In the report's queries before this rule, 12 `auto` answers of 420 (14 of `cif`, 17 of
+            // `bnb`) were not_found with the right pose as the best candidate and cleared these bars;
+            // none with a wrong one did (a weak margin of 0.2 would have let one through). Held out
+            // (every 7th query, 203): +2 right, none wrong.
             weak_min_score: 0.25,
             weak_min_hit_fraction: 0.6,
             weak_min_margin: 0.25,
