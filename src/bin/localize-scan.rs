@@ -860,16 +860,23 @@ fn set_threads(threads: Option<usize>) -> Result<()> {
     Ok(())
 }
 
-/// The localizer settings: defaults, overridden by a TOML file when given.
-fn load_config(path: Option<&Path>) -> Result<LocalizerConfig> {
+/// Settings: the defaults, overridden by a TOML file when given (`what` names them in errors).
+fn load_toml_config<T: serde::de::DeserializeOwned + Default>(
+    path: Option<&Path>,
+    what: &str,
+) -> Result<T> {
     let Some(path) = path else {
-        return Ok(LocalizerConfig::default());
+        return Ok(T::default());
     };
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("{}: cannot read", path.display()))?;
-    let config: LocalizerConfig = toml::from_str(&text)
-        .with_context(|| format!("{}: not a valid localizer configuration", path.display()))?;
-    Ok(config)
+    toml::from_str(&text)
+        .with_context(|| format!("{}: not a valid {what} configuration", path.display()))
+}
+
+/// The localizer settings.
+fn load_config(path: Option<&Path>) -> Result<LocalizerConfig> {
+    load_toml_config(path, "localizer")
 }
 
 fn run_localize(args: &LocalizeArgs) -> Result<()> {
@@ -992,16 +999,9 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
     Ok(())
 }
 
-/// The MCL settings: defaults, overridden by a TOML file when given.
+/// The MCL settings.
 fn load_mcl_config(path: Option<&Path>) -> Result<MclConfig> {
-    let Some(path) = path else {
-        return Ok(MclConfig::default());
-    };
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
-    let config: MclConfig = toml::from_str(&text)
-        .with_context(|| format!("{}: not a valid MCL configuration", path.display()))?;
-    Ok(config)
+    load_toml_config(path, "MCL")
 }
 
 /// Sets `odom_pose` of every query from the chosen source; returns a description for stderr.
