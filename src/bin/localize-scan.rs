@@ -470,16 +470,7 @@ fn parse_max_queries(values: &[String]) -> Result<(Option<usize>, BTreeMap<Strin
 fn run_eval(args: &EvalArgs) -> Result<()> {
     let mut logs = args.log.clone();
     if let Some(dir) = &args.all {
-        let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
-            .with_context(|| format!("{}: cannot list the folder", dir.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.to_string_lossy().ends_with("-corrected.log.gz"))
-            .collect();
-        if found.is_empty() {
-            bail!("{}: no *-corrected.log.gz in this folder", dir.display());
-        }
-        found.sort();
-        logs.extend(found);
+        logs.extend(corrected_logs_in(dir)?);
     }
     let user_case = match (&args.map, &args.scans, &args.gt) {
         (Some(map), Some(scans), Some(gt)) => Some((map, scans, gt)),

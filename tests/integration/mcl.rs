@@ -2,7 +2,7 @@
 //! first half, queries from the second), raw odometry from the log's ODOM lines.
 
 use crate::common::shared_data;
-use cifloc::build_map::{build_map, BuildMapConfig};
+use cifloc::eval::cases::case_from_log;
 use cifloc::eval::mcl_compare::{attach_odometry, time_to_fix, CompareConfig};
 use cifloc::eval::Reference;
 use cifloc::geometry::{angle_diff, heading, pose2, pose_error};
@@ -26,26 +26,20 @@ fn intel() -> &'static Intel {
     static CASE: OnceLock<Intel> = OnceLock::new();
     CASE.get_or_init(|| {
         let log = shared_data().join("radish-corrected/intel-corrected.log.gz");
-        let records: Vec<ScanRecord> = carmen::open_laser_scans(&log)
-            .unwrap()
-            .collect::<Result<_, _>>()
-            .unwrap();
-        let half = records.len() / 2;
-        let posed: Vec<_> = records[..half]
+        let mut case = case_from_log(&log).unwrap();
+        let references = case
+            .references
             .iter()
-            .map(|r| (r.logged_pose.as_ref().unwrap(), &r.scan))
+            .map(|r| r.as_ref().unwrap().map_from_laser)
             .collect();
-        let grid = build_map(posed.iter().copied(), &BuildMapConfig::default()).unwrap();
-        let references = records[half..]
-            .iter()
-            .map(|r| r.logged_pose.unwrap())
-            .collect();
-        let mut queries: Vec<ScanRecord> = records[half..].to_vec();
         let track = OdometryTrack::new(carmen::read_odometry(&log).unwrap());
-        assert_eq!(attach_odometry(&mut queries, &track), queries.len());
+        assert_eq!(
+            attach_odometry(&mut case.queries, &track),
+            case.queries.len()
+        );
         Intel {
-            grid,
-            queries,
+            grid: case.grid,
+            queries: case.queries,
             references,
         }
     })
