@@ -10,6 +10,7 @@
 
 use crate::error::ConfigError;
 use crate::geometry::{pose2, Pose2};
+use crate::map::{distance_transform_1d, Scratch};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, Point2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -45,6 +46,13 @@ pub struct IcpConfig {
     pub converged_rotation_rad: f64,
     /// Fewer dense correspondences than this is a failure.
     pub min_correspondences: usize,
+    /// Cell [m] of the nearest-map-point lookup grid that replaces the k-d tree in the dense
+    /// correspondence search (an exact distance transform that keeps the nearest point of each cell;
+    /// the point returned is the nearest to the cell's centre, at most half a cell diagonal from the
+    /// exact one). 0 uses the k-d tree. Default 0.05 m, the resolution of the maps we see.
+    pub lookup_cell_m: f64,
+    /// Lookup grids of more cells than this are not built (the k-d tree answers instead).
+    pub max_lookup_cells: usize,
 }
 
 impl Default for IcpConfig {
@@ -63,6 +71,8 @@ impl Default for IcpConfig {
             converged_translation_m: 1e-4,
             converged_rotation_rad: 1e-4,
             min_correspondences: 10,
+            lookup_cell_m: 0.05,
+            max_lookup_cells: 100_000_000,
         }
     }
 }
@@ -98,6 +108,12 @@ impl IcpConfig {
                 message: format!("must lie in (0, 1], got {}", self.distance_decay),
             });
         }
+        if !(self.lookup_cell_m.is_finite() && self.lookup_cell_m >= 0.0) {
+            return Err(ConfigError {
+                field: "lookup_cell_m",
+                message: format!("must be 0 or more, got {}", self.lookup_cell_m),
+            });
+        }
         if !(self.feature_gain.is_finite() && self.feature_gain >= 0.0) {
             return Err(ConfigError {
                 field: "feature_gain",
@@ -128,6 +144,7 @@ pub struct IcpMap {
     points: Vec<Point2<f64>>,
     normals: Vec<Option<Vector2<f64>>>,
     tree: ImmutableKdTree<f64, 2>,
+    lookup: Option<NearestLookup>,
     features: Vec<Feature>,
     feature_tree: Option<ImmutableKdTree<f64, 2>>,
     config: IcpConfig,
@@ -212,10 +229,23 @@ impl IcpMap {
                 .collect();
             ImmutableKdTree::new_from_slice(&coords)
         });
+        let lookup = (config.lookup_cell_m > 0.0)
+            .then(|| {
+                NearestLookup::build(
+                    &points,
+                    config.lookup_cell_m,
+                    config
+                        .initial_max_distance_m
+                        .max(config.final_max_distance_m),
+                    config.max_lookup_cells,
+                )
+            })
+            .flatten();
         Ok(Self {
             points,
             normals,
             tree,
+            lookup,
             features,
             feature_tree,
             config,
@@ -313,6 +343,15 @@ impl IcpMap {
         })
     }
 
+    /// The map point nearest to `q` (from the lookup grid when there is one), `None` when the
+    /// lookup knows it is beyond every correspondence distance.
+    fn nearest_point(&self, q: &Point2<f64>) -> Option<usize> {
+        match &self.lookup {
+            Some(lookup) => lookup.get(q, &self.points),
+            None => Some(self.tree.nearest_one::<SquaredEuclidean>(&[q.x, q.y]).item as usize),
+        }
+    }
+
     fn linearize(
         &self,
         scan_points: &[Point2<f64>],
@@ -334,12 +373,14 @@ impl IcpMap {
         };
         for p in scan_points {
             let q = transform(p);
-            let nearest = self.tree.nearest_one::<SquaredEuclidean>(&[q.x, q.y]);
-            if nearest.distance > max_d2 {
+            let Some(nearest) = self.nearest_point(&q) else {
+                continue;
+            };
+            let target = self.points[nearest];
+            let error = q - target;
+            if error.norm_squared() > max_d2 {
                 continue;
             }
-            let target = self.points[nearest.item as usize];
-            let error = q - target;
             // d(R p)/d theta = (-(R p)_y, (R p)_x)
             let rp = Vector2::new(q.x - x.x, q.y - x.y);
             let d_theta = Vector2::new(-rp.y, rp.x);
@@ -349,7 +390,7 @@ impl IcpMap {
             if distance < c.inlier_distance_m {
                 out.inliers += 1;
             }
-            match self.normals[nearest.item as usize] {
+            match self.normals[nearest] {
                 Some(n) => {
                     let r = n.dot(&error);
                     let w = cauchy(r, c.kernel_scale_m);
@@ -392,6 +433,138 @@ impl IcpMap {
             }
         }
         out
+    }
+}
+
+/// For each cell of a grid over the map points' bounding box (padded by the largest correspondence
+/// distance), the index of the point nearest to the cell's centre: one exact two-pass distance
+/// transform with the nearest source carried along (Felzenszwalb & Huttenlocher), so a query costs one
+/// array read instead of a k-d tree descent (which was most of ICP's time).
+struct NearestLookup {
+    min_corner: Point2<f64>,
+    cell_m: f64,
+    width: usize,
+    height: usize,
+    /// Point index per cell, row-major; `u32::MAX` where the nearest point is farther than the
+    /// padding (no correspondence can come from there).
+    nearest: Vec<u32>,
+}
+
+impl NearestLookup {
+    fn build(
+        points: &[Point2<f64>],
+        cell_m: f64,
+        max_distance_m: f64,
+        max_cells: usize,
+    ) -> Option<Self> {
+        if points.is_empty() || points.len() >= u32::MAX as usize {
+            return None;
+        }
+        let pad = max_distance_m + 2.0 * cell_m;
+        let (mut lo, mut hi) = (points[0], points[0]);
+        for p in points {
+            lo = Point2::new(lo.x.min(p.x), lo.y.min(p.y));
+            hi = Point2::new(hi.x.max(p.x), hi.y.max(p.y));
+        }
+        // Points of a grid map are cell centres: a half-cell shift puts them at lookup cell centres
+        // rather than on the lookup's cell borders when the two resolutions agree.
+        let min_corner = Point2::new(lo.x - pad - 0.5 * cell_m, lo.y - pad - 0.5 * cell_m);
+        let width = ((hi.x - lo.x + 2.0 * pad) / cell_m).ceil() as usize + 1;
+        let height = ((hi.y - lo.y + 2.0 * pad) / cell_m).ceil() as usize + 1;
+        if width.checked_mul(height)? > max_cells {
+            return None;
+        }
+        // The point of each cell (the first one when several share it).
+        let mut occupant = vec![u32::MAX; width * height];
+        for (i, p) in points.iter().enumerate() {
+            let col = ((p.x - min_corner.x) / cell_m) as usize;
+            let row = ((p.y - min_corner.y) / cell_m) as usize;
+            let slot = &mut occupant[row * width + col];
+            if *slot == u32::MAX {
+                *slot = i as u32;
+            }
+        }
+        let far = (width * width + height * height) as f64 + 1.0;
+        let n = width.max(height);
+        let mut scratch = Scratch::new(n);
+        let (mut line, mut out, mut source) = (vec![0.0; n], vec![0.0; n], vec![0; n]);
+        // Rows: squared column distance to the nearest occupied cell of the row, and its column.
+        let mut row_d2 = vec![0.0; width * height];
+        let mut row_col = vec![0u32; width * height];
+        for row in 0..height {
+            let cells = row * width..(row + 1) * width;
+            for (value, &o) in line.iter_mut().zip(&occupant[cells.clone()]) {
+                *value = if o == u32::MAX { far } else { 0.0 };
+            }
+            distance_transform_1d(
+                &line[..width],
+                &mut out[..width],
+                Some(&mut source[..width]),
+                &mut scratch,
+            );
+            row_d2[cells.clone()].copy_from_slice(&out[..width]);
+            for (dst, &src) in row_col[cells].iter_mut().zip(&source[..width]) {
+                *dst = src as u32;
+            }
+        }
+        // Columns: the row whose nearest occupied cell is nearest overall.
+        let limit_cells = pad / cell_m;
+        let limit_d2 = limit_cells * limit_cells;
+        let mut nearest = vec![u32::MAX; width * height];
+        for col in 0..width {
+            for row in 0..height {
+                line[row] = row_d2[row * width + col];
+            }
+            distance_transform_1d(
+                &line[..height],
+                &mut out[..height],
+                Some(&mut source[..height]),
+                &mut scratch,
+            );
+            for row in 0..height {
+                if out[row] <= limit_d2 {
+                    let from_row = source[row];
+                    let from_col = row_col[from_row * width + col] as usize;
+                    nearest[row * width + col] = occupant[from_row * width + from_col];
+                }
+            }
+        }
+        Some(Self {
+            min_corner,
+            cell_m,
+            width,
+            height,
+            nearest,
+        })
+    }
+
+    /// The nearest of the points stored in the 3 x 3 cells around `q`'s cell, by true distance:
+    /// nearly always the exact nearest (the test measures how nearly).
+    fn get(&self, q: &Point2<f64>, points: &[Point2<f64>]) -> Option<usize> {
+        let col = ((q.x - self.min_corner.x) / self.cell_m).floor();
+        let row = ((q.y - self.min_corner.y) / self.cell_m).floor();
+        // The padding leaves a ring of cells with no point in it, so the neighbours exist.
+        if !(col >= 1.0
+            && row >= 1.0
+            && col + 1.0 < self.width as f64
+            && row + 1.0 < self.height as f64)
+        {
+            return None;
+        }
+        let (col, row) = (col as usize, row as usize);
+        let mut best: Option<(f64, usize)> = None;
+        for r in row - 1..=row + 1 {
+            for &index in &self.nearest[r * self.width + col - 1..=r * self.width + col + 1] {
+                if index == u32::MAX {
+                    continue;
+                }
+                let d2 = (points[index as usize] - q).norm_squared();
+                if best.is_none_or(|(b, i)| d2 < b || (d2 == b && (index as usize) < i)) {
+                    best = Some((d2, index as usize));
+                }
+            }
+        }
+        best.map(|(_, i)| i)
     }
 }
 
@@ -535,6 +708,45 @@ mod tests {
         assert_eq!(result.feature_pairs, 3);
         let (dt, dr) = pose_error(&result.map_from_laser, &truth);
         assert!(dt < 0.01 && dr < 0.003, "{dt} {dr}");
+    }
+
+    #[test]
+    fn the_lookup_grid_returns_the_nearest_point_to_within_half_a_cell() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // Occupied cell centres of a 5 cm grid, as a map gives them.
+        let cell = 0.05;
+        let points: Vec<Point2<f64>> = (0..300)
+            .map(|_| {
+                let (col, row) = (rng.random_range(0..160), rng.random_range(0..60));
+                Point2::new(
+                    -3.0 + (col as f64 + 0.5) * cell,
+                    1.0 + (row as f64 + 0.5) * cell,
+                )
+            })
+            .collect();
+        let lookup = NearestLookup::build(&points, cell, 1.0, usize::MAX).unwrap();
+        let half_diagonal = cell * std::f64::consts::FRAC_1_SQRT_2;
+        let mut inexact = 0;
+        for _ in 0..5000 {
+            let q = Point2::new(rng.random_range(-5.0..7.0), rng.random_range(-1.0..6.0));
+            let exact = points
+                .iter()
+                .map(|p| (p - q).norm())
+                .fold(f64::INFINITY, f64::min);
+            match lookup.get(&q, &points) {
+                Some(i) => {
+                    let found = (points[i] - q).norm();
+                    assert!(
+                        found <= exact + half_diagonal,
+                        "{q}: {found} against {exact}"
+                    );
+                    inexact += usize::from(found > exact + 1e-12);
+                }
+                None => assert!(exact > 1.0, "{q}: nearest at {exact} but none returned"),
+            }
+        }
+        // 2 of 5000 measured (a point two cells away beating the 3 x 3 neighbourhood's best).
+        assert!(inexact <= 5, "{inexact} of 5000 not the exact nearest");
     }
 
     #[test]

@@ -270,14 +270,14 @@ impl DistanceField {
         let mut scratch = Scratch::new(w.max(h));
         for row in 0..h {
             line[..w].copy_from_slice(&squared[row * w..row * w + w]);
-            distance_transform_1d(&line[..w], &mut out[..w], &mut scratch);
+            distance_transform_1d(&line[..w], &mut out[..w], None, &mut scratch);
             squared[row * w..row * w + w].copy_from_slice(&out[..w]);
         }
         for col in 0..w {
             for row in 0..h {
                 line[row] = squared[row * w + col];
             }
-            distance_transform_1d(&line[..h], &mut out[..h], &mut scratch);
+            distance_transform_1d(&line[..h], &mut out[..h], None, &mut scratch);
             for row in 0..h {
                 squared[row * w + col] = out[row];
             }
@@ -329,13 +329,15 @@ impl DistanceField {
     }
 }
 
-struct Scratch {
+/// Working memory of [`distance_transform_1d`], reused across lines.
+pub(crate) struct Scratch {
     v: Vec<usize>,
     z: Vec<f64>,
 }
 
 impl Scratch {
-    fn new(n: usize) -> Self {
+    /// Room for lines of up to `n` values.
+    pub(crate) fn new(n: usize) -> Self {
         Self {
             v: vec![0; n],
             z: vec![0.0; n + 1],
@@ -344,7 +346,13 @@ impl Scratch {
 }
 
 /// 1D squared distance transform under the lower envelope of parabolas (Felzenszwalb & Huttenlocher).
-fn distance_transform_1d(f: &[f64], d: &mut [f64], s: &mut Scratch) {
+/// With `source`, also the index `p` that attains `d[q] = (q - p)^2 + f[p]` (the nearest source).
+pub(crate) fn distance_transform_1d(
+    f: &[f64],
+    d: &mut [f64],
+    mut source: Option<&mut [usize]>,
+    s: &mut Scratch,
+) {
     let n = f.len();
     if n == 0 {
         return;
@@ -380,6 +388,9 @@ fn distance_transform_1d(f: &[f64], d: &mut [f64], s: &mut Scratch) {
         }
         let p = v[k] as f64;
         *out = (qf - p) * (qf - p) + f[v[k]];
+        if let Some(source) = source.as_deref_mut() {
+            source[q] = v[k];
+        }
     }
 }
 
