@@ -64,9 +64,12 @@ impl Default for VerifyConfig {
             // In the report's queries before this rule, 12 `auto` answers of 420 (14 of `cif`, 17 of
             // `bnb`) were not_found with the right pose as the best candidate and cleared these bars;
             // none with a wrong one did (a weak margin of 0.2 would have let one through). Held out
-            // (every 7th query, 203): +2 right, none wrong.
+            // (every 7th query, 203): +2 right, none wrong. A hit fraction of 0.45 instead of 0.6
+            // (2026-12-13): +2 right, none wrong in `auto` on the report's queries (+1 / 0 `bnb`,
+            // +3 / +1 `cif`, the wrong one a 1.06 m slide along an ACES corridor); no change on every
+            // 7th; 0.4 let the same through.
             weak_min_score: 0.25,
-            weak_min_hit_fraction: 0.6,
+            weak_min_hit_fraction: 0.45,
             weak_min_margin: 0.25,
             distinct_distance_m: 0.5,
             distinct_angle_rad: 10f64.to_radians(),
@@ -441,7 +444,7 @@ mod tests {
         // ... not with a runner-up within the weak margin, few hits, or a very low score.
         let d = verifier.decide(&[(a, weak(0.35, 0.75)), (far, weak(0.2, 0.5))]);
         assert_eq!(d.status, Status::NotFound);
-        let d = verifier.decide(&[(a, weak(0.35, 0.5))]);
+        let d = verifier.decide(&[(a, weak(0.35, 0.4))]);
         assert_eq!(d.status, Status::NotFound);
         let d = verifier.decide(&[(a, weak(0.2, 0.9))]);
         assert_eq!(d.status, Status::NotFound);
