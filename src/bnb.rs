@@ -51,8 +51,15 @@ use std::f64::consts::PI;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-/// The stored value of probability 1.0 in the likelihood grids (values are `u16`).
-pub const PROBABILITY_SCALE: u16 = u16::MAX;
+/// A stored likelihood: one byte, so the precomputed grids take half the memory (and cache) of
+/// `u16`. Measured against `u16` (2026-12-13): the same outcome for every one of the report's 421
+/// `auto` queries and every 7th query (203), at 0.7x the search time on the ACES case and 0.67x on
+/// the infinite corridor (one thread, `--method bnb`). Sorting each heading's point offsets into
+/// memory order gained nothing.
+pub type Likelihood = u8;
+
+/// The stored value of probability 1.0 in the likelihood grids.
+pub const PROBABILITY_SCALE: Likelihood = Likelihood::MAX;
 
 /// Parameters of the branch-and-bound search. Every field has a default (see [`Default`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -338,12 +345,12 @@ struct PoolGrid {
     offset: i32,
     width: usize,
     height: usize,
-    data: Vec<u16>,
+    data: Vec<Likelihood>,
 }
 
 impl PoolGrid {
     #[inline]
-    fn get(&self, x: i32, y: i32, outside: u16) -> u16 {
+    fn get(&self, x: i32, y: i32, outside: Likelihood) -> Likelihood {
         // Negative coordinates wrap to huge values and fail the bounds check.
         let xx = x.wrapping_add(self.offset) as u32 as usize;
         let yy = y.wrapping_add(self.offset) as u32 as usize;
@@ -360,11 +367,11 @@ impl PoolGrid {
 /// windows that tile its window, which is exact and O(cells) per level (Cartographer uses a sliding
 /// window max per row and column instead; the result is the same).
 fn build_pyramid(
-    base: &[u16],
+    base: &[Likelihood],
     width: usize,
     height: usize,
     depth: u32,
-    outside: u16,
+    outside: Likelihood,
 ) -> Vec<PoolGrid> {
     let mut levels = Vec::with_capacity(depth as usize);
     levels.push(PoolGrid {
@@ -554,7 +561,7 @@ pub struct BnbMatcher {
     height: usize,
     resolution_m: f64,
     map_from_grid: Pose2,
-    outside: u16,
+    outside: Likelihood,
     /// `levels[d]` is the max-pooled grid of width `2^d`; `levels[0]` is the likelihood grid.
     levels: Vec<PoolGrid>,
 }
@@ -564,15 +571,16 @@ impl BnbMatcher {
     ///
     /// Likelihood of a cell: `max(floor, exp(-d^2 / (2 sigma^2)))` with `d` the distance to the
     /// nearest occupied cell centre and `floor` = 1 (occupied), `free_probability` or
-    /// `unknown_probability`; stored as `u16` (1.0 = [`PROBABILITY_SCALE`]). A blurred likelihood
+    /// `unknown_probability`; stored as one byte (1.0 = [`PROBABILITY_SCALE`]). A blurred likelihood
     /// field rather than Cartographer's raw submap probabilities, because our map is a thresholded
     /// trinary image: without blur a half-cell offset would drop a wall point from 1 to the floor.
     pub fn new(grid: &OccupancyGrid, config: &BnbConfig) -> Result<BnbMatcher, ConfigError> {
         config.validate()?;
-        let quantise = |p: f64| (p.clamp(0.0, 1.0) * PROBABILITY_SCALE as f64).round() as u16;
+        let quantise =
+            |p: f64| (p.clamp(0.0, 1.0) * PROBABILITY_SCALE as f64).round() as Likelihood;
         let field = grid.distance_field();
         let inv_two_sigma2 = 1.0 / (2.0 * config.blur_sigma_m * config.blur_sigma_m);
-        let base: Vec<u16> = grid
+        let base: Vec<Likelihood> = grid
             .cells()
             .iter()
             .zip(field.distances_m())
@@ -619,7 +627,7 @@ impl BnbMatcher {
     pub fn memory_bytes(&self) -> usize {
         self.levels
             .iter()
-            .map(|l| l.data.len() * std::mem::size_of::<u16>())
+            .map(|l| l.data.len() * std::mem::size_of::<Likelihood>())
             .sum()
     }
 
@@ -1062,8 +1070,10 @@ mod tests {
     #[test]
     fn pooled_grids_equal_brute_force_window_max() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let (w, h, depth, outside) = (37usize, 23usize, 5u32, 777u16);
-        let base: Vec<u16> = (0..w * h).map(|_| rng.random_range(0..60000)).collect();
+        let (w, h, depth, outside) = (37usize, 23usize, 5u32, 177 as Likelihood);
+        let base: Vec<Likelihood> = (0..w * h)
+            .map(|_| rng.random_range(0..=PROBABILITY_SCALE))
+            .collect();
         let levels = build_pyramid(&base, w, h, depth, outside);
         assert_eq!(levels.len(), depth as usize);
         let at = |x: i32, y: i32| {
@@ -1078,7 +1088,7 @@ mod tests {
             // Every stored origin and a margin of origins beyond the stored range on each side.
             for y in -win - 3..h as i32 + 3 {
                 for x in -win - 3..w as i32 + 3 {
-                    let mut brute = 0u16;
+                    let mut brute: Likelihood = 0;
                     for yy in y..y + win {
                         for xx in x..x + win {
                             brute = brute.max(at(xx, yy));
