@@ -33,6 +33,13 @@ pub struct LayeringConfig {
     /// ... and the scan has at least this many keypoints: a pose from one keypoint pair or triangle
     /// has no other keypoints to contradict it.
     pub accept_min_keypoints: usize,
+    /// The fast path also answers alone from a scan with at least this many keypoints ...
+    pub accept_many_keypoints: usize,
+    /// ... when its best scores at least this ...
+    pub accept_score_many_keypoints: f64,
+    /// ... and beats the runner-up by this much: more keypoints agreeing on one pose is evidence
+    /// a lower score lacks.
+    pub accept_margin_many_keypoints: f64,
     /// Scans with fewer valid beams are `not_found` at once.
     pub min_valid_beams: usize,
     /// The fallback's initial bound is the fast path's best pose scored by branch and bound, times this
@@ -55,6 +62,15 @@ impl Default for LayeringConfig {
             // 203), those from scans with 2-3 keypoints were 2 right and 2 wrong (180-degree flips);
             // with 4 or more, 184 right and 1 wrong.
             accept_min_keypoints: 4,
+            // Offline on the report's queries, of the fast path's `localized` answers where `auto` fell
+            // back: with >= 8 keypoints, score >= 0.7 and margin >= 0.2, 58 right and 0 wrong (6
+            // keypoints: +5 right, +2 wrong; score 0.6: +37 right, +1 wrong). Then measured in `auto`
+            // (2026-12-13): the same outcome for every query of the report's 421, every 7th (203) and
+            // every 5th (566), the fallback running for 59 % instead of 72 %, 53 % instead of 67 % and
+            // 54 % instead of 68 % of them.
+            accept_many_keypoints: 8,
+            accept_score_many_keypoints: 0.7,
+            accept_margin_many_keypoints: 0.2,
             min_valid_beams: 20,
             // 1.0 against 0.75, `auto`, two workers: the report's 421 queries 84.8 % right / 1.4 % wrong
             // against 81.9 / 1.7 at 0.62x the median time; every 7th query (203) 86.7 / 2.5 against
@@ -485,9 +501,13 @@ impl MapIndex {
         let runner = decision
             .runner_up
             .map_or(0.0, |i| candidates[i].score.score);
-        decision.status == Status::Localized
-            && best_score >= self.layering.accept_score
-            && best_score - runner >= self.layering.accept_margin
+        let l = &self.layering;
+        let margin = best_score - runner;
+        let strong = best_score >= l.accept_score && margin >= l.accept_margin;
+        let many_agree = scan_keypoints >= l.accept_many_keypoints
+            && best_score >= l.accept_score_many_keypoints
+            && margin >= l.accept_margin_many_keypoints;
+        decision.status == Status::Localized && (strong || many_agree)
     }
 
     fn answer(&self, candidates: &[Candidate], stats: LocalizeStats) -> Localization {
@@ -595,6 +615,12 @@ mod tests {
         let strong = [candidate(1.0, 0.95, cif), candidate(4.0, 0.30, cif)];
         assert!(index.confident(&strong, 8));
         assert!(!index.confident(&strong, 3));
+        // Below accept_score, only scans with many keypoints answer alone, and only with a margin.
+        let fair = [candidate(1.0, 0.75, cif), candidate(4.0, 0.5, cif)];
+        assert!(index.confident(&fair, 8));
+        assert!(!index.confident(&fair, 7));
+        let close = [candidate(1.0, 0.75, cif), candidate(4.0, 0.6, cif)];
+        assert!(!index.confident(&close, 12));
         let answer = index.answer(&agreed_best, LocalizeStats::default());
         assert!(answer.paths_agree);
         assert!(!index.answer(&clear, LocalizeStats::default()).paths_agree);
