@@ -26,20 +26,10 @@ pub struct LayeringConfig {
     pub max_cif_hypotheses: usize,
     /// Candidates of branch and bound refined and verified.
     pub max_bnb_candidates: usize,
-    /// In `auto`, the fast path answers alone only when its best verified score reaches this ...
-    pub accept_score: f64,
-    /// ... and beats the best distinct runner-up by this much ...
-    pub accept_margin: f64,
-    /// ... and the scan has at least this many keypoints: a pose from one keypoint pair or triangle
-    /// has no other keypoints to contradict it.
-    pub accept_min_keypoints: usize,
-    /// The fast path also answers alone from a scan with at least this many keypoints ...
-    pub accept_many_keypoints: usize,
-    /// ... when its best scores at least this ...
-    pub accept_score_many_keypoints: f64,
-    /// ... and beats the runner-up by this much: more keypoints agreeing on one pose is evidence
-    /// a lower score lacks.
-    pub accept_margin_many_keypoints: f64,
+    /// In `auto`, the fast path answers alone when one of these tiers holds for its `localized` best
+    /// (any one suffices); otherwise the fallback runs. More keypoints agreeing on one pose is evidence
+    /// a lower score lacks, so the tiers trade keypoints for score.
+    pub accept_tiers: Vec<AcceptTier>,
     /// Scans with fewer valid beams are `not_found` at once.
     pub min_valid_beams: usize,
     /// The fallback's initial bound is the fast path's best pose scored by branch and bound, times this
@@ -56,21 +46,34 @@ impl Default for LayeringConfig {
         Self {
             max_cif_hypotheses: 12,
             max_bnb_candidates: 8,
-            accept_score: 0.8,
-            accept_margin: 0.25,
             // Of the fast path's own answers in two runs of the report's queries (421 + every 7th,
             // 203), those from scans with 2-3 keypoints were 2 right and 2 wrong (180-degree flips);
-            // with 4 or more, 184 right and 1 wrong.
-            accept_min_keypoints: 4,
-            // Offline on the report's queries, of the fast path's `localized` answers where `auto` fell
-            // back: with >= 8 keypoints, score >= 0.7 and margin >= 0.2, 58 right and 0 wrong (6
-            // keypoints: +5 right, +2 wrong; score 0.6: +37 right, +1 wrong). Then measured in `auto`
-            // (2026-12-13): the same outcome for every query of the report's 421, every 7th (203) and
-            // every 5th (566), the fallback running for 59 % instead of 72 %, 53 % instead of 67 % and
-            // 54 % instead of 68 % of them.
-            accept_many_keypoints: 8,
-            accept_score_many_keypoints: 0.7,
-            accept_margin_many_keypoints: 0.2,
+            // with 4 or more, 184 right and 1 wrong: the first tier.
+            //
+            // The other two (2026-12-13): offline, the fast path's `localized` answers on queries
+            // where `auto` fell back, on the report's queries (421), every 7th (203) and every 5th
+            // (566). With >= 8 keypoints at score 0.7 / margin 0.2: the same outcome for every
+            // query of all three (confirmed by running `auto`), the fallback running for 59 / 53 / 54 %
+            // of them instead of 72 / 67 / 68 %; at 6 keypoints +2 wrong, at score 0.6 +1 wrong. Adding
+            // >= 10 keypoints at score 0.5: +1 right, 0 / +1 right, none wrong, the fallback at 46 /
+            // 41 / 42 %; at 8 keypoints and 0.5, +3 wrong; at 10 and 0.4, +1 wrong (every 7th).
+            accept_tiers: vec![
+                AcceptTier {
+                    min_keypoints: 4,
+                    min_score: 0.8,
+                    min_margin: 0.25,
+                },
+                AcceptTier {
+                    min_keypoints: 8,
+                    min_score: 0.7,
+                    min_margin: 0.2,
+                },
+                AcceptTier {
+                    min_keypoints: 10,
+                    min_score: 0.5,
+                    min_margin: 0.2,
+                },
+            ],
             min_valid_beams: 20,
             // 1.0 against 0.75, `auto`, two workers: the report's 421 queries 84.8 % right / 1.4 % wrong
             // against 81.9 / 1.7 at 0.62x the median time; every 7th query (203) 86.7 / 2.5 against
@@ -83,6 +86,20 @@ impl Default for LayeringConfig {
             agreed_min_margin: 0.02,
         }
     }
+}
+
+/// When the fast path's best answers alone in `auto`: the scan has at least `min_keypoints` keypoints
+/// and the best verified pose scores at least `min_score` and beats the runner-up by `min_margin`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AcceptTier {
+    /// Scan keypoints with descriptors: a pose from one keypoint pair or triangle has no other
+    /// keypoints to contradict it.
+    pub min_keypoints: usize,
+    /// Verification score of the best.
+    pub min_score: f64,
+    /// Its margin over the best distinct runner-up.
+    pub min_margin: f64,
 }
 
 /// Every stage's settings, readable from TOML/JSON with serde; each field documents its default.
@@ -490,7 +507,8 @@ impl MapIndex {
 
     /// Whether the fast path's best verified candidate is good enough to skip the fallback.
     fn confident(&self, candidates: &[Candidate], scan_keypoints: usize) -> bool {
-        if scan_keypoints < self.layering.accept_min_keypoints {
+        let tiers = &self.layering.accept_tiers;
+        if tiers.iter().all(|t| scan_keypoints < t.min_keypoints) {
             return false;
         }
         let decision = self.decide(candidates);
@@ -501,13 +519,13 @@ impl MapIndex {
         let runner = decision
             .runner_up
             .map_or(0.0, |i| candidates[i].score.score);
-        let l = &self.layering;
         let margin = best_score - runner;
-        let strong = best_score >= l.accept_score && margin >= l.accept_margin;
-        let many_agree = scan_keypoints >= l.accept_many_keypoints
-            && best_score >= l.accept_score_many_keypoints
-            && margin >= l.accept_margin_many_keypoints;
-        decision.status == Status::Localized && (strong || many_agree)
+        decision.status == Status::Localized
+            && tiers.iter().any(|t| {
+                scan_keypoints >= t.min_keypoints
+                    && best_score >= t.min_score
+                    && margin >= t.min_margin
+            })
     }
 
     fn answer(&self, candidates: &[Candidate], stats: LocalizeStats) -> Localization {
@@ -615,10 +633,13 @@ mod tests {
         let strong = [candidate(1.0, 0.95, cif), candidate(4.0, 0.30, cif)];
         assert!(index.confident(&strong, 8));
         assert!(!index.confident(&strong, 3));
-        // Below accept_score, only scans with many keypoints answer alone, and only with a margin.
+        // Lower scores answer alone only from scans with more keypoints, and only with a margin.
         let fair = [candidate(1.0, 0.75, cif), candidate(4.0, 0.5, cif)];
         assert!(index.confident(&fair, 8));
         assert!(!index.confident(&fair, 7));
+        let low = [candidate(1.0, 0.55, cif), candidate(4.0, 0.3, cif)];
+        assert!(index.confident(&low, 10));
+        assert!(!index.confident(&low, 9));
         let close = [candidate(1.0, 0.75, cif), candidate(4.0, 0.6, cif)];
         assert!(!index.confident(&close, 12));
         let answer = index.answer(&agreed_best, LocalizeStats::default());

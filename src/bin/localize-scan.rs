@@ -875,6 +875,7 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
         bail!("give --map MAP.yaml and --scans QUERIES, or a subcommand (build-map, info); see --help");
     };
     set_threads(args.threads)?;
+    let config = load_config(args.config.as_deref())?;
     let started = Instant::now();
     let map = map_server::read_map(map_path)?;
     eprintln!(
@@ -910,8 +911,7 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
         LocalizeChoice::Mcl => return run_mcl_sequence(args, &map.grid, scans_path, queries),
     };
     let started = Instant::now();
-    let index =
-        MapIndex::build(&map.grid, &LocalizerConfig::default()).context("indexing the map")?;
+    let index = MapIndex::build(&map.grid, &config).context("indexing the map")?;
     let s = index.stats();
     eprintln!(
         "map indexed in {:.0} ms (distance field {:.0}, keypoints and triangles {:.0}, ICP trees {:.0}, branch-and-bound grids {:.0}): {} viewpoints every {:.2} m, {} map keypoints, {} triangles, {} occupied points",

@@ -171,6 +171,8 @@ fn bad_inputs_name_the_file_and_exit_nonzero() {
     let short_log = dir.path().join("short.clf");
     std::fs::write(&short_log, "FLASER 180 1.0 2.0\n").unwrap();
     let bag = shared_data().join("rosbag2/intel_ros2");
+    let bad_config = dir.path().join("bad.toml");
+    std::fs::write(&bad_config, "[layering]\nmin_valid_beam = 3\n").unwrap();
     let bad_tum = dir.path().join("gt.tum");
     std::fs::write(
         &bad_tum,
@@ -240,6 +242,17 @@ fn bad_inputs_name_the_file_and_exit_nonzero() {
                 "/odom".into(),
             ],
             "has schema `nav_msgs/msg/Odometry`, expected `sensor_msgs/msg/LaserScan`",
+        ),
+        (
+            vec![
+                "--map".into(),
+                "maps/intel.yaml".into(),
+                "--scans".into(),
+                "scans/intel-queries.clf".into(),
+                "--config".into(),
+                bad_config.display().to_string(),
+            ],
+            "bad.toml: not a valid localizer configuration",
         ),
         (
             vec!["info".into(), "/no/such/log.clf".into()],
@@ -317,4 +330,36 @@ fn eval_on_a_case_writes_results_that_add_up() {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
             .unwrap();
     assert_eq!(summary[0]["summary"]["n"].as_u64(), Some(n as u64));
+}
+
+#[test]
+fn the_main_command_takes_its_settings_from_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("strict.toml");
+    // No scan has this many valid beams: every one must come back not_found.
+    std::fs::write(&config, "[layering]\nmin_valid_beams = 100000\n").unwrap();
+    let args = [
+        "--map",
+        "maps/intel.yaml",
+        "--scans",
+        "scans/intel-queries.clf",
+        "--limit",
+        "3",
+        "--format",
+        "jsonl",
+    ];
+    let with = run(&[&args[..], &["--config", &config.display().to_string()]].concat());
+    assert!(with.status.success(), "{}", stderr(&with));
+    let statuses = |o: &Output| -> Vec<String> {
+        stdout(o)
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v["status"].as_str().unwrap().to_string()
+            })
+            .collect()
+    };
+    assert_eq!(statuses(&with), vec!["not_found"; 3]);
+    let without = run(&args);
+    assert!(statuses(&without).iter().any(|s| s == "localized"));
 }
