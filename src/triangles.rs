@@ -422,6 +422,12 @@ pub struct MapFeatures {
     keypoints: Vec<MapKeypoint>,
     /// Sorted by `(cell(s0), cell(s1), cell(s2))` with cells of `side_tolerance_m` (see [`quantise`]).
     triangles: Vec<MapTriangle>,
+    /// `cell(s2)` of each triangle, beside them: the binary searches within a run read these
+    /// 4-byte keys instead of quantising each probed triangle's side.
+    third_cells: Vec<i32>,
+    /// Where each `(cell(s0), cell(s1))` run of `triangles` starts: a dense table over the cells the
+    /// triangles use, so a lookup binary-searches only its run instead of the whole list.
+    runs: TriangleRuns,
     pairs: PairIndex,
     stats: MapFeatureStats,
 }
@@ -607,12 +613,16 @@ impl MapFeatures {
             })
             .collect();
         triangles.sort_by(|a, b| a.1.cmp(&b.1).then(a.0.vertices.cmp(&b.0.vertices)));
+        let runs = TriangleRuns::new(&triangles.iter().map(|(_, k)| *k).collect::<Vec<_>>());
+        let third_cells: Vec<i32> = triangles.iter().map(|(_, k)| k[2]).collect();
         let mut triangles: Vec<MapTriangle> = triangles.into_iter().map(|(t, _)| t).collect();
         triangles.shrink_to_fit();
         let memory_bytes = keypoints.capacity() * std::mem::size_of::<MapKeypoint>()
             + triangles.capacity() * std::mem::size_of::<MapTriangle>()
             + pairs.pairs.capacity() * std::mem::size_of::<MapPair>()
-            + pairs.starts.capacity() * std::mem::size_of::<u32>();
+            + pairs.starts.capacity() * std::mem::size_of::<u32>()
+            + third_cells.capacity() * std::mem::size_of::<i32>()
+            + runs.starts.capacity() * std::mem::size_of::<u32>();
         let stats = MapFeatureStats {
             keypoints: keypoints.len(),
             triangles: triangles.len(),
@@ -624,6 +634,8 @@ impl MapFeatures {
             config: *config,
             keypoints,
             triangles,
+            third_cells,
+            runs,
             pairs,
             stats,
         }
@@ -807,13 +819,6 @@ impl MapFeatures {
         (hypotheses, stats)
     }
 
-    /// The sort key of a map triangle: its quantised sides. Computed from the stored `f32` sides both when
-    /// sorting and when searching, so the two always agree.
-    fn cell_of(&self, t: &MapTriangle) -> [i32; 3] {
-        t.sides_m
-            .map(|s| quantise(s as f64, self.config.side_tolerance_m))
-    }
-
     /// Looks one scan triangle up in the index and appends the proposals of the matches.
     fn match_triangle(
         &self,
@@ -845,12 +850,10 @@ impl MapFeatures {
             let hi = sides.map(|s| quantise(s + tol, tol));
             for c0 in lo[0]..=hi[0] {
                 for c1 in lo[1]..=hi[1] {
-                    let from = self
-                        .triangles
-                        .partition_point(|t| self.cell_of(t) < [c0, c1, lo[2]]);
-                    let to = self
-                        .triangles
-                        .partition_point(|t| self.cell_of(t) <= [c0, c1, hi[2]]);
+                    let run = self.runs.get(c0, c1);
+                    let thirds = &self.third_cells[run.clone()];
+                    let from = run.start + thirds.partition_point(|&c| c < lo[2]);
+                    let to = run.start + thirds.partition_point(|&c| c <= hi[2]);
                     for tri in &self.triangles[from..to] {
                         stats.lookups += 1;
                         if (0..3).any(|k| (tri.sides_m[k] as f64 - sides[k]).abs() > tol) {
@@ -893,6 +896,46 @@ impl MapFeatures {
                 }
             }
         }
+    }
+}
+
+/// Start of each `(c0, c1)` run of cells in the sorted triangle list, for `c0, c1` in `first..first + n`.
+#[derive(Debug, Clone, Default)]
+struct TriangleRuns {
+    first: i32,
+    n: usize,
+    /// `n * n + 1` entries; run `(c0, c1)` is `starts[i]..starts[i + 1]`, `i = (c0 - first) * n + c1 - first`.
+    starts: Vec<u32>,
+}
+
+impl TriangleRuns {
+    /// From the sorted keys of the triangles.
+    fn new(keys: &[[i32; 3]]) -> Self {
+        let Some(first) = keys.iter().map(|k| k[0].min(k[1])).min() else {
+            return Self::default();
+        };
+        let last = keys.iter().map(|k| k[0].max(k[1])).max().unwrap_or(first);
+        let n = (last - first + 1) as usize;
+        let mut starts = vec![0u32; n * n + 1];
+        // Count each run, then prefix sums turn counts into starts (the keys are sorted, so the runs
+        // are contiguous and in this order).
+        for k in keys {
+            starts[(k[0] - first) as usize * n + (k[1] - first) as usize + 1] += 1;
+        }
+        for i in 1..starts.len() {
+            starts[i] += starts[i - 1];
+        }
+        Self { first, n, starts }
+    }
+
+    /// The index range of run `(c0, c1)` (empty when no triangle has those cells).
+    fn get(&self, c0: i32, c1: i32) -> std::ops::Range<usize> {
+        let (a, b) = (c0 - self.first, c1 - self.first);
+        if a < 0 || b < 0 || a as usize >= self.n || b as usize >= self.n {
+            return 0..0;
+        }
+        let i = a as usize * self.n + b as usize;
+        self.starts[i] as usize..self.starts[i + 1] as usize
     }
 }
 
