@@ -101,7 +101,16 @@ impl Descriptor {
 /// Histogram intersection `sum_k min(a_k, b_k) / 4` [-]: 1 for equal descriptors, 0 for disjoint ones (each
 /// descriptor holds four histograms of mass 1). The paper scores triangles with this, Sec. 3.3.
 pub fn histogram_intersection(a: &[f64; DESCRIPTOR_LEN], b: &[f64; DESCRIPTOR_LEN]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x.min(*y)).sum::<f64>() / 4.0
+    // Four running sums (one per lane of a 256-bit register) instead of one: the fast path scores
+    // 10-20 thousand matched pairs per scan, and a single chain of 32 dependent additions was a tenth
+    // of its time.
+    let mut lanes = [0.0f64; 4];
+    for (x, y) in a.chunks_exact(4).zip(b.chunks_exact(4)) {
+        for k in 0..4 {
+            lanes[k] += x[k].min(y[k]);
+        }
+    }
+    ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3])) / 4.0
 }
 
 /// Squared Euclidean distance `C = sum_k (a_k - b_k)^2` [-] (paper, Sec. 3.5), in `[0, 8]`.

@@ -36,6 +36,22 @@ pub fn angle_diff(a_rad: f64, b_rad: f64) -> f64 {
     wrap_angle(a_rad - b_rad)
 }
 
+/// `|angle_diff(a, b)|` [rad], in [0, pi]: the hot loops of matching and clustering compare angles
+/// against tolerances millions of times per scan, and `rem_euclid` (a division) was a tenth of it.
+/// NaN in, NaN out (so, like `angle_diff`, it never fails a `> tolerance` test).
+pub fn angle_distance(a_rad: f64, b_rad: f64) -> f64 {
+    let mut d = (a_rad - b_rad).abs();
+    if d >= 2.0 * PI {
+        // Only for inputs more than a turn apart.
+        d %= 2.0 * PI;
+    }
+    if d > PI {
+        2.0 * PI - d
+    } else {
+        d
+    }
+}
+
 /// Translation [m] and absolute rotation [rad] between two poses of the same frames.
 pub fn pose_error(estimate: &Pose2, truth: &Pose2) -> (f64, f64) {
     let translation = (estimate.translation.vector - truth.translation.vector).norm();
@@ -90,6 +106,7 @@ pub fn fit_rigid_weighted(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
 
     #[test]
     fn wrap_angle_keeps_half_open_interval() {
@@ -99,6 +116,21 @@ mod tests {
         assert!((wrap_angle(-7.0) - (-7.0 + 2.0 * PI)).abs() < 1e-12);
         assert!((angle_diff(3.1, -3.1) - (6.2 - 2.0 * PI)).abs() < 1e-12);
         assert!(wrap_angle(f64::NAN).is_nan());
+    }
+
+    #[test]
+    fn angle_distance_is_the_absolute_wrapped_difference() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for _ in 0..10_000 {
+            let a = rng.random_range(-20.0..20.0);
+            let b = rng.random_range(-20.0..20.0);
+            let expected = angle_diff(a, b).abs();
+            assert!((angle_distance(a, b) - expected).abs() < 1e-9, "{a} {b}");
+        }
+        assert!((angle_distance(3.1, -3.1) - (2.0 * PI - 6.2)).abs() < 1e-12);
+        assert_eq!(angle_distance(1.0, 1.0), 0.0);
+        assert!((angle_distance(PI, -PI)).abs() < 1e-12);
+        assert!(angle_distance(f64::NAN, 0.0).is_nan());
     }
 
     #[test]

@@ -33,7 +33,7 @@
 
 use crate::cif::{histogram_intersection, CifExtractor, Descriptor, DESCRIPTOR_LEN};
 use crate::error::ConfigError;
-use crate::geometry::{angle_diff, fit_rigid_weighted, wrap_angle, Pose2};
+use crate::geometry::{angle_distance, fit_rigid_weighted, wrap_angle, Pose2};
 use crate::keypoints::{KeypointDetector, KeypointKind};
 use crate::map::{CellState, DistanceField, OccupancyGrid};
 use crate::resample::Resampler;
@@ -41,6 +41,7 @@ use crate::scan::Scan;
 use nalgebra::{Point2, Vector2};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::collections::hash_map::Entry;
 use std::collections::HashMap;
 use std::f64::consts::PI;
 use std::hash::{BuildHasherDefault, Hasher};
@@ -764,8 +765,8 @@ impl MapFeatures {
                         self.pairs.near(d, [rs, rt], tol, dtol, |pair| {
                             stats.lookups += 1;
                             if (pair.distance_m as f64 - d).abs() > tol
-                                || angle_diff(rs, pair.relative_rad[0] as f64).abs() > dtol
-                                || angle_diff(rt, pair.relative_rad[1] as f64).abs() > dtol
+                                || angle_distance(rs, pair.relative_rad[0] as f64) > dtol
+                                || angle_distance(rt, pair.relative_rad[1] as f64) > dtol
                             {
                                 return;
                             }
@@ -780,16 +781,9 @@ impl MapFeatures {
                             ) else {
                                 return;
                             };
-                            // The fit uses the points only; the directions must agree with its rotation too.
-                            let theta = map_from_laser.rotation.angle();
-                            if angle_diff(dir(s) + theta, self.keypoints[m[0]].direction_rad).abs()
-                                > dtol
-                                || angle_diff(dir(t) + theta, self.keypoints[m[1]].direction_rad)
-                                    .abs()
-                                    > dtol
-                            {
-                                return;
-                            }
+                            // No direction check after the fit: with two points its rotation is the
+                            // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
+                            // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
                             stats.candidates += 1;
                             // Sec. 3.3: the descriptors decide how much a geometric match is worth.
                             let score = 0.5
@@ -861,7 +855,7 @@ impl MapFeatures {
                         }
                         // Directions in the triangle's own frame: invariant, and a cheap veto.
                         if (0..3).any(|k| {
-                            angle_diff(relative[k], tri.relative_rad[k] as f64).abs()
+                            angle_distance(relative[k], tri.relative_rad[k] as f64)
                                 > c.direction_tolerance_rad
                         }) {
                             continue;
@@ -956,7 +950,9 @@ fn cluster(
     c: &TriangleConfig,
     max: usize,
 ) -> (Vec<Hypothesis>, usize) {
-    proposals.sort_by(|a, b| {
+    // The key orders distinct proposals totally (equal keys mean equal correspondences, hence the same
+    // fit), so an unstable sort gives the stable sort's order without its buffer.
+    proposals.sort_unstable_by(|a, b| {
         b.score.total_cmp(&a.score).then_with(|| {
             let (ta, tb) = (
                 a.map_from_laser.translation.vector,
@@ -976,11 +972,17 @@ fn cluster(
         heading: f64,
         votes: usize,
         support: f64,
+        /// The next cluster of the same grid cell, in creation order (`NONE` at the end).
+        next: u32,
     }
-    // Thousands of proposals per scan, nine look-ups each: a multiplicative hash of the cell, not SipHash.
-    let mut grid: HashMap<(i64, i64), Vec<usize>, BuildHasherDefault<CellHasher>> =
-        HashMap::default();
-    let mut tallies: Vec<Tally> = Vec::new();
+    const NONE: u32 = u32::MAX;
+    // Most proposals start a cluster of their own (10-20k per scan), nine look-ups each: a
+    // multiplicative hash of the cell, not SipHash, and each cell's clusters chained through the
+    // tallies (first, last) instead of a vector per cell.
+    let mut grid: HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>> =
+        HashMap::with_capacity_and_hasher(proposals.len(), Default::default());
+    let mut tallies: Vec<Tally> = Vec::with_capacity(proposals.len());
+    let max_distance_sq = c.cluster_distance_m * c.cluster_distance_m;
     for (i, p) in proposals.iter().enumerate() {
         let t = p.map_from_laser.translation.vector;
         let heading = p.map_from_laser.rotation.angle();
@@ -988,16 +990,19 @@ fn cluster(
         let mut found = None;
         'search: for dx in -1..=1 {
             for dy in -1..=1 {
-                if let Some(list) = grid.get(&(kx + dx, ky + dy)) {
-                    for &h in list {
-                        let q = &tallies[h];
-                        if (q.translation - t).norm() <= c.cluster_distance_m
-                            && angle_diff(q.heading, heading).abs() <= c.cluster_angle_rad
-                        {
-                            found = Some(h);
-                            break 'search;
-                        }
+                let Some(&(head, _)) = grid.get(&(kx + dx, ky + dy)) else {
+                    continue;
+                };
+                let mut h = head;
+                while h != NONE {
+                    let q = &tallies[h as usize];
+                    if (q.translation - t).norm_squared() <= max_distance_sq
+                        && angle_distance(q.heading, heading) <= c.cluster_angle_rad
+                    {
+                        found = Some(h as usize);
+                        break 'search;
                     }
+                    h = q.next;
                 }
             }
         }
@@ -1007,13 +1012,24 @@ fn cluster(
                 tallies[h].support += p.score;
             }
             None => {
-                grid.entry((kx, ky)).or_default().push(tallies.len());
+                let new = tallies.len() as u32;
+                match grid.entry((kx, ky)) {
+                    Entry::Occupied(mut chain) => {
+                        let last = chain.get().1;
+                        tallies[last as usize].next = new;
+                        chain.get_mut().1 = new;
+                    }
+                    Entry::Vacant(slot) => {
+                        slot.insert((new, new));
+                    }
+                }
                 tallies.push(Tally {
                     first: i,
                     translation: t,
                     heading,
                     votes: 1,
                     support: p.score,
+                    next: NONE,
                 });
             }
         }
@@ -1021,21 +1037,31 @@ fn cluster(
     // Ranking by support: a pose that many independent triangles and pairs agree on beats one lucky match.
     // On Intel, ranking by support puts a correct pose first for 75.7 % of the localizable queries, by the
     // best score alone 20.5 % (pairs with two perfect-looking descriptors are common), by votes 71.9 %.
-    tallies.sort_by(|a, b| {
-        b.support
-            .total_cmp(&a.support)
-            .then(
-                proposals[b.first]
-                    .score
-                    .total_cmp(&proposals[a.first].score),
-            )
-            .then(b.votes.cmp(&a.votes))
-    });
+    // Creation order breaks the remaining ties, so selecting the best `max` and sorting only those is
+    // the stable sort of all of them, truncated.
     let count = tallies.len();
-    let hypotheses = tallies
+    let mut ranked: Vec<usize> = (0..count).collect();
+    let rank = |&a: &usize, &b: &usize| {
+        let (ta, tb) = (&tallies[a], &tallies[b]);
+        tb.support
+            .total_cmp(&ta.support)
+            .then(
+                proposals[tb.first]
+                    .score
+                    .total_cmp(&proposals[ta.first].score),
+            )
+            .then(tb.votes.cmp(&ta.votes))
+            .then(a.cmp(&b))
+    };
+    if max < count {
+        ranked.select_nth_unstable_by(max, rank);
+        ranked.truncate(max);
+    }
+    ranked.sort_unstable_by(rank);
+    let hypotheses = ranked
         .iter()
-        .take(max)
-        .map(|t| {
+        .map(|&k| {
+            let t = &tallies[k];
             let p = &proposals[t.first];
             Hypothesis {
                 map_from_laser: p.map_from_laser,
@@ -1242,7 +1268,7 @@ fn merge(
     }
     let compatible = |i: usize, j: usize| {
         (obs[i].position_m - obs[j].position_m).norm_squared() <= r2
-            && angle_diff(obs[i].direction_rad, obs[j].direction_rad).abs()
+            && angle_distance(obs[i].direction_rad, obs[j].direction_rad)
                 <= c.direction_tolerance_rad
     };
     let neighbours = |i: usize, out: &mut Vec<usize>| {
@@ -1434,8 +1460,8 @@ mod tests {
         let index = PairIndex::new(pairs.clone(), tol, dtol);
         let within = |p: &MapPair, d: f64, r: [f64; 2]| {
             (p.distance_m as f64 - d).abs() <= tol
-                && angle_diff(r[0], p.relative_rad[0] as f64).abs() <= dtol
-                && angle_diff(r[1], p.relative_rad[1] as f64).abs() <= dtol
+                && angle_distance(r[0], p.relative_rad[0] as f64) <= dtol
+                && angle_distance(r[1], p.relative_rad[1] as f64) <= dtol
         };
         let mut inspected = 0;
         for q in 0..500 {
