@@ -87,7 +87,11 @@ pub struct TriangleConfig {
     /// triangles of 4000 or 20000 at the same recall).
     pub max_triangles_per_view: usize,
     /// Query: at most this many scan keypoints (the nearest to the laser) form triangles and pairs; bounds
-    /// the cubic number of scan triangles. Default 40.
+    /// the cubic number of scan triangles. Default 14: scans with more keypoints are the easy ones, yet
+    /// they spent 20-350 ms proposing. 14 against 40 (`auto`): the same outcome for all of the report's
+    /// 422 queries and of every 7th (203), the median query 0.8x; the fast path alone 2 fewer right
+    /// on every 7th. At 12: one fewer right on the report's queries, 0.65x; at 10: one lost and one
+    /// gained there, 0.55x, one fewer right on every 7th.
     pub max_scan_keypoints: usize,
     /// Whether matched triangles propose hypotheses. Default true.
     pub use_triangles: bool,
@@ -118,7 +122,7 @@ impl Default for TriangleConfig {
             side_tolerance_m: 0.2,
             direction_tolerance_rad: 20f64.to_radians(),
             max_triangles_per_view: 1000,
-            max_scan_keypoints: 40,
+            max_scan_keypoints: 14,
             use_triangles: true,
             use_pairs: true,
             cluster_distance_m: 0.3,
