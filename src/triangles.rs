@@ -98,6 +98,11 @@ pub struct TriangleConfig {
     /// Whether matched keypoint pairs propose hypotheses. Default true (Intel: a pose within 0.3 m / 3
     /// degrees among the hypotheses for 76 % of the queries from triangles alone, 87 % with pairs).
     pub use_pairs: bool,
+    /// A matched pair proposes only when the mean histogram intersection of its two descriptor pairs
+    /// reaches this: a speed knob. Default 0 (every geometric match proposes). 0.5 on the report's
+    /// 422 queries: hypotheses 0.7x, `auto` 85.3 % right / 1.4 % wrong as at 0, but 39 outcomes of
+    /// `auto` and `cif` changed both ways; 0.6: 84.4 / 1.7 %.
+    pub min_pair_score: f64,
     /// Hypotheses closer than this in translation [m] (and `cluster_angle_rad` in heading) are one.
     /// Default 0.3.
     pub cluster_distance_m: f64,
@@ -125,6 +130,7 @@ impl Default for TriangleConfig {
             max_scan_keypoints: 14,
             use_triangles: true,
             use_pairs: true,
+            min_pair_score: 0.0,
             cluster_distance_m: 0.3,
             cluster_angle_rad: 3f64.to_radians(),
             max_hypotheses: 50,
@@ -189,6 +195,9 @@ impl TriangleConfig {
                 "use_triangles",
                 "at least one of use_triangles and use_pairs must be on",
             );
+        }
+        if !(0.0..=1.0).contains(&self.min_pair_score) {
+            return err("min_pair_score", "must be in [0, 1]");
         }
         if !(self.cluster_distance_m.is_finite() && self.cluster_distance_m >= 0.0) {
             return err(
@@ -775,6 +784,21 @@ impl MapFeatures {
                                 return;
                             }
                             let m = pair.ends.map(|e| e as usize);
+                            // Sec. 3.3: the descriptors decide how much a geometric match is worth.
+                            let score = 0.5
+                                * (histogram_intersection(
+                                    &scan_descriptors[s].histograms,
+                                    &self.keypoints[m[0]].histograms,
+                                ) + histogram_intersection(
+                                    &scan_descriptors[t].histograms,
+                                    &self.keypoints[m[1]].histograms,
+                                ));
+                            if score < c.min_pair_score {
+                                return;
+                            }
+                            // No direction check after the fit: with two points its rotation is the
+                            // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
+                            // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
                             let Some(map_from_laser) = fit_rigid_weighted(
                                 &[point(s), point(t)],
                                 &[
@@ -785,19 +809,7 @@ impl MapFeatures {
                             ) else {
                                 return;
                             };
-                            // No direction check after the fit: with two points its rotation is the
-                            // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
-                            // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
                             stats.candidates += 1;
-                            // Sec. 3.3: the descriptors decide how much a geometric match is worth.
-                            let score = 0.5
-                                * (histogram_intersection(
-                                    &scan_descriptors[s].histograms,
-                                    &self.keypoints[m[0]].histograms,
-                                ) + histogram_intersection(
-                                    &scan_descriptors[t].histograms,
-                                    &self.keypoints[m[1]].histograms,
-                                ));
                             proposals.push(Proposal {
                                 map_from_laser,
                                 score,

@@ -218,6 +218,46 @@ fn planted_pair_is_found_and_fixes_the_pose() {
 }
 
 #[test]
+fn pairs_below_the_descriptor_bar_do_not_propose() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let kps = planted_map(&mut rng);
+    let all: Vec<usize> = (0..kps.len()).collect();
+    let geometric = TriangleConfig {
+        use_triangles: false,
+        ..Default::default()
+    };
+    let barred = TriangleConfig {
+        min_pair_score: 0.99,
+        ..geometric
+    };
+    let features = MapFeatures::from_keypoints(kps.clone(), &[all.clone()], &barred).unwrap();
+    let map_from_laser = pose2(3.0, -2.0, 0.7);
+    let scan: Vec<Descriptor> = [1usize, 0]
+        .iter()
+        .map(|&i| scan_descriptor(&kps[i], &map_from_laser.inverse()))
+        .collect();
+    // Identical descriptors (intersection 1) pass the bar...
+    assert!(near(
+        &features.hypotheses(&scan)[0],
+        &map_from_laser,
+        1e-6,
+        1e-6
+    ));
+    // ...another descriptor on the same geometry does not, and proposes without the bar.
+    let mut other = scan.clone();
+    other[0].histograms = random_histograms(&mut rng);
+    assert!(features
+        .hypotheses(&other)
+        .iter()
+        .all(|h| !near(h, &map_from_laser, 0.3, 3.0)));
+    let unbarred = MapFeatures::from_keypoints(kps, &[all], &geometric).unwrap();
+    assert!(unbarred
+        .hypotheses(&other)
+        .iter()
+        .any(|h| near(h, &map_from_laser, 1e-6, 1e-6)));
+}
+
+#[test]
 fn bad_config_is_rejected() {
     for bad in [
         TriangleConfig {
@@ -236,6 +276,10 @@ fn bad_config_is_rejected() {
         },
         TriangleConfig {
             direction_tolerance_rad: f64::NAN,
+            ..Default::default()
+        },
+        TriangleConfig {
+            min_pair_score: 1.5,
             ..Default::default()
         },
     ] {
