@@ -230,7 +230,8 @@ fn pairs_below_the_descriptor_bar_do_not_propose() {
         min_pair_score: 0.99,
         ..geometric
     };
-    let features = MapFeatures::from_keypoints(kps.clone(), &[all.clone()], &barred).unwrap();
+    let features =
+        MapFeatures::from_keypoints(kps.clone(), std::slice::from_ref(&all), &barred).unwrap();
     let map_from_laser = pose2(3.0, -2.0, 0.7);
     let scan: Vec<Descriptor> = [1usize, 0]
         .iter()
