@@ -39,14 +39,13 @@
 //! index, row, column).
 
 use crate::error::ConfigError;
-use crate::geometry::{pose2, Pose2};
+use crate::geometry::{pose2, voxel_filter, Pose2};
 use crate::map::{Cell, CellState, OccupancyGrid};
 use crate::scan::Scan;
 use nalgebra::Point2;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::cmp::Reverse;
-use std::collections::HashSet;
 use std::f64::consts::PI;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -663,19 +662,12 @@ impl BnbMatcher {
 
     /// The scan points used (laser frame): valid endpoints within `max_range_m`, voxel-filtered.
     pub fn scan_points(&self, scan: &Scan) -> Vec<Point2<f64>> {
-        let mut points = Vec::new();
-        let mut seen = HashSet::new();
-        let s = self.config.point_subsample_m;
-        for (_, p) in scan.endpoints() {
-            if p.coords.norm() > self.config.max_range_m {
-                continue;
-            }
-            if s > 0.0 && !seen.insert(((p.x / s).floor() as i64, (p.y / s).floor() as i64)) {
-                continue;
-            }
-            points.push(p);
-        }
-        points
+        let in_range = scan
+            .endpoints()
+            .into_iter()
+            .map(|(_, p)| p)
+            .filter(|p| p.coords.norm() <= self.config.max_range_m);
+        voxel_filter(in_range, self.config.point_subsample_m)
     }
 
     /// The heading step used for these laser-frame points [rad], before rounding to `2 pi / n`.

@@ -52,6 +52,22 @@ pub fn angle_distance(a_rad: f64, b_rad: f64) -> f64 {
     }
 }
 
+/// Keeps the first point of each square cell of side `cell_m` (KISS-ICP's voxel filter), in input
+/// order; `cell_m <= 0` keeps every point.
+pub fn voxel_filter(
+    points: impl IntoIterator<Item = Point2<f64>>,
+    cell_m: f64,
+) -> Vec<Point2<f64>> {
+    let mut seen = std::collections::HashSet::new();
+    points
+        .into_iter()
+        .filter(|p| {
+            cell_m <= 0.0
+                || seen.insert(((p.x / cell_m).floor() as i64, (p.y / cell_m).floor() as i64))
+        })
+        .collect()
+}
+
 /// Translation [m] and absolute rotation [rad] between two poses of the same frames.
 pub fn pose_error(estimate: &Pose2, truth: &Pose2) -> (f64, f64) {
     let translation = (estimate.translation.vector - truth.translation.vector).norm();
@@ -131,6 +147,21 @@ mod tests {
         assert_eq!(angle_distance(1.0, 1.0), 0.0);
         assert!((angle_distance(PI, -PI)).abs() < 1e-12);
         assert!(angle_distance(f64::NAN, 0.0).is_nan());
+    }
+
+    #[test]
+    fn voxel_filter_keeps_the_first_point_per_cell() {
+        let points = [
+            Point2::new(0.05, 0.05),
+            Point2::new(0.15, 0.1),
+            Point2::new(0.25, 0.1),
+            Point2::new(-0.05, 0.1),
+        ];
+        assert_eq!(
+            voxel_filter(points, 0.2),
+            vec![points[0], points[2], points[3]]
+        );
+        assert_eq!(voxel_filter(points, 0.0), points.to_vec());
     }
 
     #[test]

@@ -9,7 +9,7 @@
 //! first-order estimate for ICP).
 
 use crate::error::ConfigError;
-use crate::geometry::{pose2, Pose2};
+use crate::geometry::{pose2, voxel_filter, Pose2};
 use crate::map::{distance_transform_1d, Scratch};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, Point2, Vector2, Vector3};
@@ -53,6 +53,11 @@ pub struct IcpConfig {
     pub lookup_cell_m: f64,
     /// Lookup grids of more cells than this are not built (the k-d tree answers instead).
     pub max_lookup_cells: usize,
+    /// Voxel-filter cell [m] of the scan points ICP aligns ([`IcpMap::scan_points`]): one point per
+    /// square of this side. 0 keeps them all. Default 0.15 m: against 0 (the 0.1 m resampled points),
+    /// `auto` on the report's 422 queries 86.0 % right / 0.9 % wrong instead of 85.3 / 1.4, on every
+    /// 7th (203) 86.2 / 1.5 instead of 86.7 / 2.0, refinement about 0.7x; 0.2 m: 85.8 / 1.9 there.
+    pub scan_voxel_m: f64,
 }
 
 impl Default for IcpConfig {
@@ -73,6 +78,7 @@ impl Default for IcpConfig {
             min_correspondences: 10,
             lookup_cell_m: 0.05,
             max_lookup_cells: 100_000_000,
+            scan_voxel_m: 0.15,
         }
     }
 }
@@ -112,6 +118,12 @@ impl IcpConfig {
             return Err(ConfigError {
                 field: "lookup_cell_m",
                 message: format!("must be 0 or more, got {}", self.lookup_cell_m),
+            });
+        }
+        if !(self.scan_voxel_m.is_finite() && self.scan_voxel_m >= 0.0) {
+            return Err(ConfigError {
+                field: "scan_voxel_m",
+                message: format!("must be 0 or more, got {}", self.scan_voxel_m),
             });
         }
         if !(self.feature_gain.is_finite() && self.feature_gain >= 0.0) {
@@ -265,6 +277,11 @@ impl IcpMap {
     /// True when the map has no occupied point.
     pub fn is_empty(&self) -> bool {
         self.points.is_empty()
+    }
+
+    /// The scan points to align, voxel-filtered at `scan_voxel_m` (once per scan, not per hypothesis).
+    pub fn scan_points(&self, points: impl IntoIterator<Item = Point2<f64>>) -> Vec<Point2<f64>> {
+        voxel_filter(points, self.config.scan_voxel_m)
     }
 
     /// Refines `initial` (`map_from_laser`) for scan points `scan_points` (laser frame) and scan keypoints
@@ -643,6 +660,32 @@ mod tests {
             let cov = result.covariance.unwrap();
             assert!(cov[(0, 0)] > 0.0 && cov[(0, 0)] < 1e-3, "{cov}");
         }
+    }
+
+    #[test]
+    fn voxel_filtered_scan_points_still_converge() {
+        let map_points = walls();
+        let config = IcpConfig {
+            scan_voxel_m: 0.15,
+            ..IcpConfig::default()
+        };
+        let icp = IcpMap::new(map_points.clone(), vec![], config).unwrap();
+        let truth = pose2(-1.0, 2.0, -2.2);
+        let scan = icp.scan_points(map_points.iter().map(|p| truth.inverse_transform_point(p)));
+        // Every 5 cm on the walls, one point per 15 cm square: a third or so remain.
+        assert!(scan.len() * 2 < map_points.len() && scan.len() * 4 > map_points.len());
+        let start = pose2(-0.8, 2.2, -2.15);
+        let result = icp.refine(&scan, &[], &start).unwrap();
+        let (dt, dr) = pose_error(&result.map_from_laser, &truth);
+        assert!(dt < 0.01 && dr < 0.002, "{dt} m {dr} rad");
+        let bad = IcpConfig {
+            scan_voxel_m: -0.1,
+            ..IcpConfig::default()
+        };
+        assert_eq!(
+            IcpMap::new(map_points, vec![], bad).unwrap_err().field,
+            "scan_voxel_m"
+        );
     }
 
     #[test]

@@ -359,10 +359,9 @@ impl MapIndex {
         let t = Instant::now();
         let polylines = self.resampler.resample(scan);
         // ICP aligns the uniformly resampled points: even density, no clutter shorter than a polyline.
-        let mut points: Vec<Point2<f64>> = polylines
-            .iter()
-            .flat_map(|p| p.points_m.iter().copied())
-            .collect();
+        let mut points = self
+            .icp
+            .scan_points(polylines.iter().flat_map(|p| p.points_m.iter().copied()));
         if points.len() < 10 {
             points = scan.endpoints().into_iter().map(|(_, p)| p).collect();
         }
