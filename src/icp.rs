@@ -54,9 +54,11 @@ pub struct IcpConfig {
     /// Lookup grids of more cells than this are not built (the k-d tree answers instead).
     pub max_lookup_cells: usize,
     /// Voxel-filter cell [m] of the scan points ICP aligns ([`IcpMap::scan_points`]): one point per
-    /// square of this side. 0 keeps them all. Default 0.15 m: against 0 (the 0.1 m resampled points),
-    /// `auto` on the report's 422 queries 86.0 % right / 0.9 % wrong instead of 85.3 / 1.4, on every
-    /// 7th (203) 86.2 / 1.5 instead of 86.7 / 2.0, refinement about 0.7x; 0.2 m: 85.8 / 1.9 there.
+    /// square of this side. 0 keeps them all. Default 0: at 0.15 m refinement takes about 0.7x the
+    /// time, but `auto`'s answers move both ways: on the report's 422 queries 86.0 % right / 0.9 %
+    /// wrong instead of 85.3 / 1.4, on every 7th (203) 86.2 / 1.5 instead of 86.7 / 2.0, on every
+    /// 5th (566) 84.6 / 2.7 instead of 84.6 / 1.9 (freiburg-079: 10 wrong instead of 6); 0.12 m and
+    /// 0.2 m did no better on the report's queries (84.6 / 1.4, 85.8 / 1.9).
     pub scan_voxel_m: f64,
 }
 
@@ -78,7 +80,7 @@ impl Default for IcpConfig {
             min_correspondences: 10,
             lookup_cell_m: 0.05,
             max_lookup_cells: 100_000_000,
-            scan_voxel_m: 0.15,
+            scan_voxel_m: 0.0,
         }
     }
 }
