@@ -159,12 +159,13 @@ impl Verifier {
                 .is_some_and(|d| d as f64 >= c.min_clearance_m);
         let (mut valid, mut hits, mut checked, mut through) = (0usize, 0usize, 0usize, 0usize);
         let step_min = 0.5 * self.grid.resolution_m();
+        let laser_heading = heading(map_from_laser);
         for i in 0..scan.len() {
             let Some(r) = scan.valid_range(i) else {
                 continue;
             };
             valid += 1;
-            let a = scan.beam_angle(i) + heading(map_from_laser);
+            let a = scan.beam_angle(i) + laser_heading;
             let direction = nalgebra::Vector2::new(a.cos(), a.sin());
             let end = laser + direction * r;
             if self
