@@ -87,11 +87,11 @@ pub struct TriangleConfig {
     /// triangles of 4000 or 20000 at the same recall).
     pub max_triangles_per_view: usize,
     /// Query: at most this many scan keypoints (the nearest to the laser) form triangles and pairs; bounds
-    /// the cubic number of scan triangles. Default 14: scans with more keypoints are the easy ones, yet
-    /// they spent 20-350 ms proposing. 14 against 40 (`auto`): the same outcome for all of the report's
-    /// 422 queries and of every 7th (203), the median query 0.8x; the fast path alone 2 fewer right
-    /// on every 7th. At 12: one fewer right on the report's queries, 0.65x; at 10: one lost and one
-    /// gained there, 0.55x, one fewer right on every 7th.
+    /// the cubic number of scan triangles. Default 16: scans with more keypoints are the easy ones, yet
+    /// they spent 20-350 ms proposing. 16 against 40: the same outcome for every one of the report's
+    /// 422 queries and of every 7th (203), in `auto` and in the fast path alone. At 14 the same in
+    /// `auto`, but the fast path alone lost 4 right answers there and a right answer of the shipped
+    /// sample (query 17); at 12 `auto` lost one, at 10 one lost and one gained.
     pub max_scan_keypoints: usize,
     /// Whether matched triangles propose hypotheses. Default true.
     pub use_triangles: bool,
@@ -127,7 +127,7 @@ impl Default for TriangleConfig {
             side_tolerance_m: 0.2,
             direction_tolerance_rad: 20f64.to_radians(),
             max_triangles_per_view: 1000,
-            max_scan_keypoints: 14,
+            max_scan_keypoints: 16,
             use_triangles: true,
             use_pairs: true,
             min_pair_score: 0.0,
