@@ -262,12 +262,44 @@ struct PairIndex {
     cells: usize,
     distance_cell_m: f64,
     /// Direction bins over the circle, each at least `direction_tolerance_rad` wide.
-    bins: usize,
+    bins: DirectionBins,
+}
+
+/// Equal bins over the circle, each at least one direction tolerance wide, so an angle's tolerance
+/// window touches at most three of them.
+#[derive(Debug, Clone, Copy, Default)]
+struct DirectionBins {
+    count: usize,
+}
+
+impl DirectionBins {
+    fn new(direction_tolerance_rad: f64) -> Self {
+        Self {
+            count: ((2.0 * PI / direction_tolerance_rad).floor() as usize).clamp(1, 64),
+        }
+    }
+
+    /// The bin of an angle [rad]; the same formula serves storing and searching.
+    fn of(&self, angle: f64) -> usize {
+        let width = 2.0 * PI / self.count as f64;
+        (((angle + PI) / width).floor() as i64).rem_euclid(self.count as i64) as usize
+    }
+
+    /// The bins an angle within `tolerance` of `angle` can fall in (a hair wider for rounding).
+    fn near(&self, angle: f64, tolerance: f64) -> impl Iterator<Item = usize> {
+        let width = 2.0 * PI / self.count as f64;
+        let slack = tolerance + 1e-9;
+        let lo = ((angle - slack + PI) / width).floor() as i64;
+        let hi = ((angle + slack + PI) / width).floor() as i64;
+        let n = self.count as i64;
+        let hi = hi.min(lo + n - 1);
+        (lo..=hi).map(move |b| b.rem_euclid(n) as usize)
+    }
 }
 
 impl PairIndex {
     fn new(mut pairs: Vec<MapPair>, distance_cell_m: f64, direction_tolerance_rad: f64) -> Self {
-        let bins = ((2.0 * PI / direction_tolerance_rad).floor() as usize).clamp(1, 64);
+        let bins = DirectionBins::new(direction_tolerance_rad);
         let cell_of = |p: &MapPair| quantise(p.distance_m as f64, distance_cell_m);
         let first_cell = pairs.iter().map(cell_of).min().unwrap_or(0);
         let last_cell = pairs.iter().map(cell_of).max().unwrap_or(0);
@@ -284,12 +316,12 @@ impl PairIndex {
             let cell = (cell_of(p) - first_cell) as usize;
             index.bucket(
                 cell,
-                index.bin(p.relative_rad[0] as f64),
-                index.bin(p.relative_rad[1] as f64),
+                index.bins.of(p.relative_rad[0] as f64),
+                index.bins.of(p.relative_rad[1] as f64),
             )
         };
         pairs.sort_by(|a, b| key(a).cmp(&key(b)).then(a.ends.cmp(&b.ends)));
-        let buckets = cells * bins * bins;
+        let buckets = cells * bins.count * bins.count;
         let mut starts = vec![0u32; buckets + 1];
         for p in &pairs {
             starts[key(p) + 1] += 1;
@@ -304,24 +336,7 @@ impl PairIndex {
     }
 
     fn bucket(&self, cell: usize, bin_a: usize, bin_b: usize) -> usize {
-        (cell * self.bins + bin_a) * self.bins + bin_b
-    }
-
-    /// The direction bin of an angle [rad]; the same formula serves storing and searching.
-    fn bin(&self, angle: f64) -> usize {
-        let width = 2.0 * PI / self.bins as f64;
-        (((angle + PI) / width).floor() as i64).rem_euclid(self.bins as i64) as usize
-    }
-
-    /// The bins an angle within `tolerance` of `angle` can fall in (a hair wider for rounding).
-    fn bins_near(&self, angle: f64, tolerance: f64) -> impl Iterator<Item = usize> {
-        let width = 2.0 * PI / self.bins as f64;
-        let slack = tolerance + 1e-9;
-        let lo = ((angle - slack + PI) / width).floor() as i64;
-        let hi = ((angle + slack + PI) / width).floor() as i64;
-        let n = self.bins as i64;
-        let hi = hi.min(lo + n - 1);
-        (lo..=hi).map(move |b| b.rem_euclid(n) as usize)
+        (cell * self.bins.count + bin_a) * self.bins.count + bin_b
     }
 
     /// Every pair whose bucket can hold a pair within the tolerances of `(distance, rel_a, rel_b)`;
@@ -343,8 +358,8 @@ impl PairIndex {
             quantise(distance_m + distance_tolerance_m, self.distance_cell_m) - self.first_cell;
         let (lo, hi) = (lo.max(0), hi.min(self.cells as i32 - 1));
         for cell in lo..=hi {
-            for a in self.bins_near(relative_rad[0], direction_tolerance_rad) {
-                for b in self.bins_near(relative_rad[1], direction_tolerance_rad) {
+            for a in self.bins.near(relative_rad[0], direction_tolerance_rad) {
+                for b in self.bins.near(relative_rad[1], direction_tolerance_rad) {
                     let k = self.bucket(cell as usize, a, b);
                     let range = self.starts[k] as usize..self.starts[k + 1] as usize;
                     self.pairs[range].iter().for_each(&mut visit);
@@ -610,7 +625,9 @@ impl MapFeatures {
         );
 
         let cell = config.side_tolerance_m;
-        let mut triangles: Vec<(MapTriangle, [i32; 3])> = triple_ids
+        let bins = DirectionBins::new(config.direction_tolerance_rad);
+        // Key: the first two side cells, the direction bin of the first vertex, the third side cell.
+        let mut triangles: Vec<(MapTriangle, [i32; 4])> = triple_ids
             .iter()
             .filter_map(|t| {
                 let v = t.map(|i| i as usize);
@@ -622,13 +639,14 @@ impl MapFeatures {
                     vertices,
                     relative_rad: relative.map(|r| r as f32),
                 };
-                let key = tri.sides_m.map(|s| quantise(s as f64, cell));
-                Some((tri, key))
+                let sides = tri.sides_m.map(|s| quantise(s as f64, cell));
+                let bin = bins.of(tri.relative_rad[0] as f64) as i32;
+                Some((tri, [sides[0], sides[1], bin, sides[2]]))
             })
             .collect();
         triangles.sort_by(|a, b| a.1.cmp(&b.1).then(a.0.vertices.cmp(&b.0.vertices)));
-        let runs = TriangleRuns::new(&triangles.iter().map(|(_, k)| *k).collect::<Vec<_>>());
-        let third_cells: Vec<i32> = triangles.iter().map(|(_, k)| k[2]).collect();
+        let runs = TriangleRuns::new(&triangles.iter().map(|(_, k)| *k).collect::<Vec<_>>(), bins);
+        let third_cells: Vec<i32> = triangles.iter().map(|(_, k)| k[3]).collect();
         let mut triangles: Vec<MapTriangle> = triangles.into_iter().map(|(t, _)| t).collect();
         triangles.shrink_to_fit();
         let memory_bytes = keypoints.capacity() * std::mem::size_of::<MapKeypoint>()
@@ -858,94 +876,121 @@ impl MapFeatures {
             let relative = triangle_relative(&rotated, &[dirs[0], dirs[1], dirs[2]]);
             let lo = sides.map(|s| quantise(s - tol, tol));
             let hi = sides.map(|s| quantise(s + tol, tol));
-            for c0 in lo[0]..=hi[0] {
-                for c1 in lo[1]..=hi[1] {
-                    let run = self.runs.get(c0, c1);
-                    let thirds = &self.third_cells[run.clone()];
-                    let from = run.start + thirds.partition_point(|&c| c < lo[2]);
-                    let to = run.start + thirds.partition_point(|&c| c <= hi[2]);
-                    for tri in &self.triangles[from..to] {
-                        stats.lookups += 1;
-                        if (0..3).any(|k| (tri.sides_m[k] as f64 - sides[k]).abs() > tol) {
-                            continue;
-                        }
-                        // Directions in the triangle's own frame: invariant, and a cheap veto.
-                        if (0..3).any(|k| {
-                            angle_distance(relative[k], tri.relative_rad[k] as f64)
-                                > c.direction_tolerance_rad
-                        }) {
-                            continue;
-                        }
-                        let scan_ids = order.map(|k| ids[k]);
-                        let map_ids = tri.vertices.map(|v| v as usize);
-                        let source = rotated.points;
-                        let target = map_ids.map(|m| self.keypoints[m].position_m);
-                        let Some(map_from_laser) = fit_rigid_weighted(&source, &target, &[1.0; 3])
-                        else {
-                            continue;
-                        };
-                        stats.candidates += 1;
-                        // Sec. 3.3: the triangle's score is the histogram intersection of its three
-                        // descriptor pairs (mean, so triangles and pairs share one scale).
-                        let score = (0..3)
-                            .map(|k| {
-                                histogram_intersection(
-                                    &scan[scan_ids[k]].histograms,
-                                    &self.keypoints[map_ids[k]].histograms,
-                                )
-                            })
-                            .sum::<f64>()
-                            / 3.0;
-                        proposals.push(Proposal {
-                            map_from_laser,
-                            score,
-                            source: HypothesisSource::Triangle,
-                            correspondences: [0, 1, 2].map(|k| (scan_ids[k], map_ids[k])),
-                        });
+            let runs = (lo[0]..=hi[0]).flat_map(|c0| {
+                (lo[1]..=hi[1]).flat_map(move |c1| {
+                    self.runs
+                        .bins
+                        .near(relative[0], c.direction_tolerance_rad)
+                        .map(move |bin| self.runs.get(c0, c1, bin))
+                })
+            });
+            for run in runs {
+                let thirds = &self.third_cells[run.clone()];
+                let from = run.start + thirds.partition_point(|&c| c < lo[2]);
+                let to = run.start + thirds.partition_point(|&c| c <= hi[2]);
+                for tri in &self.triangles[from..to] {
+                    stats.lookups += 1;
+                    if (0..3).any(|k| (tri.sides_m[k] as f64 - sides[k]).abs() > tol) {
+                        continue;
                     }
+                    // Directions in the triangle's own frame: invariant, and a cheap veto.
+                    if (0..3).any(|k| {
+                        angle_distance(relative[k], tri.relative_rad[k] as f64)
+                            > c.direction_tolerance_rad
+                    }) {
+                        continue;
+                    }
+                    let scan_ids = order.map(|k| ids[k]);
+                    let map_ids = tri.vertices.map(|v| v as usize);
+                    let source = rotated.points;
+                    let target = map_ids.map(|m| self.keypoints[m].position_m);
+                    let Some(map_from_laser) = fit_rigid_weighted(&source, &target, &[1.0; 3])
+                    else {
+                        continue;
+                    };
+                    stats.candidates += 1;
+                    // Sec. 3.3: the triangle's score is the histogram intersection of its three
+                    // descriptor pairs (mean, so triangles and pairs share one scale).
+                    let score = (0..3)
+                        .map(|k| {
+                            histogram_intersection(
+                                &scan[scan_ids[k]].histograms,
+                                &self.keypoints[map_ids[k]].histograms,
+                            )
+                        })
+                        .sum::<f64>()
+                        / 3.0;
+                    proposals.push(Proposal {
+                        map_from_laser,
+                        score,
+                        source: HypothesisSource::Triangle,
+                        correspondences: [0, 1, 2].map(|k| (scan_ids[k], map_ids[k])),
+                    });
                 }
             }
         }
     }
 }
 
-/// Start of each `(c0, c1)` run of cells in the sorted triangle list, for `c0, c1` in `first..first + n`.
+/// Start of each `(c0, c1, bin)` run in the sorted triangle list (first two side cells in
+/// `first..first + n`, direction bin of the first vertex): a lookup visits only the runs its side and
+/// direction tolerances reach, then binary-searches the third side within each.
 #[derive(Debug, Clone, Default)]
 struct TriangleRuns {
     first: i32,
     n: usize,
-    /// `n * n + 1` entries; run `(c0, c1)` is `starts[i]..starts[i + 1]`, `i = (c0 - first) * n + c1 - first`.
+    bins: DirectionBins,
+    /// `n * n * bins + 1` entries; run `(c0, c1, bin)` is `starts[i]..starts[i + 1]`,
+    /// `i = ((c0 - first) * n + c1 - first) * bins + bin`.
     starts: Vec<u32>,
 }
 
 impl TriangleRuns {
-    /// From the sorted keys of the triangles.
-    fn new(keys: &[[i32; 3]]) -> Self {
+    /// From the sorted keys `[c0, c1, bin, c2]` of the triangles.
+    fn new(keys: &[[i32; 4]], bins: DirectionBins) -> Self {
         let Some(first) = keys.iter().map(|k| k[0].min(k[1])).min() else {
-            return Self::default();
+            return Self {
+                bins,
+                ..Self::default()
+            };
         };
         let last = keys.iter().map(|k| k[0].max(k[1])).max().unwrap_or(first);
         let n = (last - first + 1) as usize;
-        let mut starts = vec![0u32; n * n + 1];
+        let mut runs = Self {
+            first,
+            n,
+            bins,
+            starts: vec![0u32; n * n * bins.count + 1],
+        };
         // Count each run, then prefix sums turn counts into starts (the keys are sorted, so the runs
         // are contiguous and in this order).
         for k in keys {
-            starts[(k[0] - first) as usize * n + (k[1] - first) as usize + 1] += 1;
+            let i = runs
+                .index(k[0], k[1], k[2] as usize)
+                .expect("keys within the runs' range");
+            runs.starts[i + 1] += 1;
         }
-        for i in 1..starts.len() {
-            starts[i] += starts[i - 1];
+        for i in 1..runs.starts.len() {
+            runs.starts[i] += runs.starts[i - 1];
         }
-        Self { first, n, starts }
+        runs
     }
 
-    /// The index range of run `(c0, c1)` (empty when no triangle has those cells).
-    fn get(&self, c0: i32, c1: i32) -> std::ops::Range<usize> {
+    fn index(&self, c0: i32, c1: i32, bin: usize) -> Option<usize> {
         let (a, b) = (c0 - self.first, c1 - self.first);
-        if a < 0 || b < 0 || a as usize >= self.n || b as usize >= self.n {
-            return 0..0;
+        if a < 0 || b < 0 || a as usize >= self.n || b as usize >= self.n || bin >= self.bins.count
+        {
+            return None;
         }
-        let i = a as usize * self.n + b as usize;
-        self.starts[i] as usize..self.starts[i + 1] as usize
+        Some((a as usize * self.n + b as usize) * self.bins.count + bin)
+    }
+
+    /// The index range of run `(c0, c1, bin)` (empty when no triangle has those cells).
+    fn get(&self, c0: i32, c1: i32, bin: usize) -> std::ops::Range<usize> {
+        match self.index(c0, c1, bin) {
+            Some(i) => self.starts[i] as usize..self.starts[i + 1] as usize,
+            None => 0..0,
+        }
     }
 }
 
