@@ -267,7 +267,7 @@ struct PairIndex {
 
 /// Equal bins over the circle, each at least one direction tolerance wide, so an angle's tolerance
 /// window touches at most three of them.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 struct DirectionBins {
     count: usize,
 }
@@ -935,7 +935,7 @@ impl MapFeatures {
 /// Start of each `(c0, c1, bin)` run in the sorted triangle list (first two side cells in
 /// `first..first + n`, direction bin of the first vertex): a lookup visits only the runs its side and
 /// direction tolerances reach, then binary-searches the third side within each.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 struct TriangleRuns {
     first: i32,
     n: usize,
@@ -950,8 +950,10 @@ impl TriangleRuns {
     fn new(keys: &[[i32; 4]], bins: DirectionBins) -> Self {
         let Some(first) = keys.iter().map(|k| k[0].min(k[1])).min() else {
             return Self {
+                first: 0,
+                n: 0,
                 bins,
-                ..Self::default()
+                starts: vec![0],
             };
         };
         let last = keys.iter().map(|k| k[0].max(k[1])).max().unwrap_or(first);
