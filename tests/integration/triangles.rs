@@ -176,16 +176,29 @@ fn planted_triangle_is_found_with_its_correspondences_and_its_mirror_is_not() {
     }
 }
 
+/// Pairs alone (triangles off) over all of `kps`, seen from one view.
+fn pairs_only(kps: &[MapKeypoint], config: TriangleConfig) -> MapFeatures {
+    let all: Vec<usize> = (0..kps.len()).collect();
+    let config = TriangleConfig {
+        use_triangles: false,
+        ..config
+    };
+    MapFeatures::from_keypoints(kps.to_vec(), &[all], &config).unwrap()
+}
+
+/// The planted pair (map keypoints 1 and 0) as a scan sees it from `map_from_laser`.
+fn planted_pair_scan(kps: &[MapKeypoint], map_from_laser: &Pose2) -> Vec<Descriptor> {
+    [1usize, 0]
+        .iter()
+        .map(|&i| scan_descriptor(&kps[i], &map_from_laser.inverse()))
+        .collect()
+}
+
 #[test]
 fn planted_pair_is_found_and_fixes_the_pose() {
     let mut rng = ChaCha8Rng::seed_from_u64(12);
     let kps = planted_map(&mut rng);
-    let all: Vec<usize> = (0..kps.len()).collect();
-    let config = TriangleConfig {
-        use_triangles: false,
-        ..Default::default()
-    };
-    let features = MapFeatures::from_keypoints(kps.clone(), &[all], &config).unwrap();
+    let features = pairs_only(&kps, TriangleConfig::default());
     assert!(features.stats().pairs > 300, "{:?}", features.stats());
     for trial in 0..20 {
         let map_from_laser = pose2(
@@ -193,10 +206,7 @@ fn planted_pair_is_found_and_fixes_the_pose() {
             rng.random_range(-20.0..20.0),
             rng.random_range(-PI..PI),
         );
-        let scan: Vec<Descriptor> = [1usize, 0]
-            .iter()
-            .map(|&i| scan_descriptor(&kps[i], &map_from_laser.inverse()))
-            .collect();
+        let scan = planted_pair_scan(&kps, &map_from_laser);
         let hyps = features.hypotheses(&scan);
         let best = &hyps[0];
         assert!(
@@ -221,22 +231,15 @@ fn planted_pair_is_found_and_fixes_the_pose() {
 fn pairs_below_the_descriptor_bar_do_not_propose() {
     let mut rng = ChaCha8Rng::seed_from_u64(13);
     let kps = planted_map(&mut rng);
-    let all: Vec<usize> = (0..kps.len()).collect();
-    let geometric = TriangleConfig {
-        use_triangles: false,
-        ..Default::default()
-    };
-    let barred = TriangleConfig {
-        min_pair_score: 0.99,
-        ..geometric
-    };
-    let features =
-        MapFeatures::from_keypoints(kps.clone(), std::slice::from_ref(&all), &barred).unwrap();
+    let features = pairs_only(
+        &kps,
+        TriangleConfig {
+            min_pair_score: 0.99,
+            ..Default::default()
+        },
+    );
     let map_from_laser = pose2(3.0, -2.0, 0.7);
-    let scan: Vec<Descriptor> = [1usize, 0]
-        .iter()
-        .map(|&i| scan_descriptor(&kps[i], &map_from_laser.inverse()))
-        .collect();
+    let scan = planted_pair_scan(&kps, &map_from_laser);
     // Identical descriptors (intersection 1) pass the bar...
     assert!(near(
         &features.hypotheses(&scan)[0],
@@ -251,7 +254,7 @@ fn pairs_below_the_descriptor_bar_do_not_propose() {
         .hypotheses(&other)
         .iter()
         .all(|h| !near(h, &map_from_laser, 0.3, 3.0)));
-    let unbarred = MapFeatures::from_keypoints(kps, &[all], &geometric).unwrap();
+    let unbarred = pairs_only(&kps, TriangleConfig::default());
     assert!(unbarred
         .hypotheses(&other)
         .iter()
