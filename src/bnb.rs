@@ -39,7 +39,7 @@
 //! index, row, column).
 
 use crate::error::ConfigError;
-use crate::geometry::{pose2, voxel_filter, Pose2};
+use crate::geometry::{floor_i64, pose2, voxel_filter, Pose2};
 use crate::map::{Cell, CellState, OccupancyGrid};
 use crate::scan::Scan;
 use nalgebra::Point2;
@@ -652,8 +652,8 @@ impl BnbMatcher {
             .iter()
             .map(|p| {
                 let q = grid_from_laser * p;
-                let col = (q.x / self.resolution_m).floor() as i64;
-                let row = (q.y / self.resolution_m).floor() as i64;
+                let col = floor_i64(q.x / self.resolution_m);
+                let row = floor_i64(q.y / self.resolution_m);
                 self.likelihood(col, row)
             })
             .sum();

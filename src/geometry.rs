@@ -18,6 +18,19 @@ pub fn heading(pose: &Pose2) -> f64 {
     pose.rotation.angle()
 }
 
+/// `x.floor() as i64`, exactly (NaN gives 0, out-of-range values saturate), without the libm call
+/// that `f64::floor` becomes on the baseline x86-64 target: cell look-ups in ICP, verification and
+/// clustering run it millions of times per scan, and the call was 4-5 % of the fast path.
+#[inline]
+pub fn floor_i64(x: f64) -> i64 {
+    let truncated = x as i64;
+    if (truncated as f64) > x {
+        truncated.saturating_sub(1)
+    } else {
+        truncated
+    }
+}
+
 /// Wraps an angle to (-pi, pi] [rad]; non-finite input stays non-finite.
 pub fn wrap_angle(angle_rad: f64) -> f64 {
     if !angle_rad.is_finite() {
@@ -62,8 +75,7 @@ pub fn voxel_filter(
     points
         .into_iter()
         .filter(|p| {
-            cell_m <= 0.0
-                || seen.insert(((p.x / cell_m).floor() as i64, (p.y / cell_m).floor() as i64))
+            cell_m <= 0.0 || seen.insert((floor_i64(p.x / cell_m), floor_i64(p.y / cell_m)))
         })
         .collect()
 }
@@ -132,6 +144,34 @@ mod tests {
         assert!((wrap_angle(-7.0) - (-7.0 + 2.0 * PI)).abs() < 1e-12);
         assert!((angle_diff(3.1, -3.1) - (6.2 - 2.0 * PI)).abs() < 1e-12);
         assert!(wrap_angle(f64::NAN).is_nan());
+    }
+
+    #[test]
+    fn floor_i64_is_floor_then_cast() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut values: Vec<f64> = (0..10_000).map(|_| rng.random_range(-1e4..1e4)).collect();
+        values.extend([
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            0.5,
+            -0.5,
+            1e-300,
+            -1e-300,
+            2.5e15,
+            -2.5e15,
+            1e300,
+            -1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            f64::MIN_POSITIVE,
+            -f64::MIN_POSITIVE,
+        ]);
+        for x in values {
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
     }
 
     #[test]

@@ -560,13 +560,15 @@ impl NearestLookup {
     /// The nearest of the points stored in the 3 x 3 cells around `q`'s cell, by true distance:
     /// nearly always the exact nearest (the test measures how nearly).
     fn get(&self, q: &Point2<f64>, points: &[Point2<f64>]) -> Option<usize> {
-        let col = ((q.x - self.min_corner.x) / self.cell_m).floor();
-        let row = ((q.y - self.min_corner.y) / self.cell_m).floor();
-        // The padding leaves a ring of cells with no point in it, so the neighbours exist.
+        let col = (q.x - self.min_corner.x) / self.cell_m;
+        let row = (q.y - self.min_corner.y) / self.cell_m;
+        // The padding leaves a ring of cells with no point in it, so the neighbours exist. The bounds
+        // hold for the unrounded quotients exactly when they hold for their floors, and truncation
+        // is then the floor (without its libm call).
         if !(col >= 1.0
             && row >= 1.0
-            && col + 1.0 < self.width as f64
-            && row + 1.0 < self.height as f64)
+            && col < self.width as f64 - 1.0
+            && row < self.height as f64 - 1.0)
         {
             return None;
         }

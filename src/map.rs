@@ -183,8 +183,10 @@ impl OccupancyGrid {
     /// The cell containing a map-frame point, or `None` outside the grid.
     pub fn world_to_cell(&self, p_map: &Point2<f64>) -> Option<Cell> {
         let p = self.map_to_grid_frame(p_map);
-        let col = (p.x / self.resolution_m).floor();
-        let row = (p.y / self.resolution_m).floor();
+        // Bounds on the unrounded quotient, then truncation: the same cell as `floor` (the two agree
+        // on [0, width)), without its libm call.
+        let col = p.x / self.resolution_m;
+        let row = p.y / self.resolution_m;
         if col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64 {
             Some(Cell {
                 col: col as usize,
@@ -311,8 +313,9 @@ impl DistanceField {
     /// Distance [m] at the cell holding a map-frame point, or `None` outside the grid.
     pub fn at_point(&self, p_map: &Point2<f64>) -> Option<f32> {
         let p = self.map_from_grid.inverse_transform_point(p_map);
-        let col = (p.x / self.resolution_m).floor();
-        let row = (p.y / self.resolution_m).floor();
+        // As in `OccupancyGrid::world_to_cell`: truncation of an in-range quotient is its floor.
+        let col = p.x / self.resolution_m;
+        let row = p.y / self.resolution_m;
         if col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64 {
             self.at_cell(Cell {
                 col: col as usize,

@@ -33,7 +33,7 @@
 
 use crate::cif::{histogram_intersection, CifExtractor, Descriptor, DESCRIPTOR_LEN};
 use crate::error::ConfigError;
-use crate::geometry::{angle_distance, fit_rigid_weighted, wrap_angle, Pose2};
+use crate::geometry::{angle_distance, fit_rigid_weighted, floor_i64, wrap_angle, Pose2};
 use crate::keypoints::{KeypointDetector, KeypointKind};
 use crate::map::{CellState, DistanceField, OccupancyGrid};
 use crate::resample::Resampler;
@@ -282,15 +282,15 @@ impl DirectionBins {
     /// The bin of an angle [rad]; the same formula serves storing and searching.
     fn of(&self, angle: f64) -> usize {
         let width = 2.0 * PI / self.count as f64;
-        (((angle + PI) / width).floor() as i64).rem_euclid(self.count as i64) as usize
+        floor_i64((angle + PI) / width).rem_euclid(self.count as i64) as usize
     }
 
     /// The bins an angle within `tolerance` of `angle` can fall in (a hair wider for rounding).
     fn near(&self, angle: f64, tolerance: f64) -> impl Iterator<Item = usize> {
         let width = 2.0 * PI / self.count as f64;
         let slack = tolerance + 1e-9;
-        let lo = ((angle - slack + PI) / width).floor() as i64;
-        let hi = ((angle + slack + PI) / width).floor() as i64;
+        let lo = floor_i64((angle - slack + PI) / width);
+        let hi = floor_i64((angle + slack + PI) / width);
         let n = self.count as i64;
         let hi = hi.min(lo + n - 1);
         (lo..=hi).map(move |b| b.rem_euclid(n) as usize)
@@ -1027,7 +1027,7 @@ fn cluster(
         })
     });
     let cell = c.cluster_distance_m.max(1e-3);
-    let key = |t: &Vector2<f64>| ((t.x / cell).floor() as i64, (t.y / cell).floor() as i64);
+    let key = |t: &Vector2<f64>| (floor_i64(t.x / cell), floor_i64(t.y / cell));
     /// A cluster while proposals are assigned: its first (best) proposal and the tallies.
     struct Tally {
         first: usize,
@@ -1212,7 +1212,7 @@ fn pair_invariants(a: &Point2<f64>, dir_a: f64, b: &Point2<f64>, dir_b: f64) -> 
 }
 
 fn quantise(x: f64, cell: f64) -> i32 {
-    (x / cell).floor().clamp(-1e9, 1e9) as i32
+    floor_i64(x / cell).clamp(-1_000_000_000, 1_000_000_000) as i32
 }
 
 /// Viewpoints: free cells on a lattice of `viewpoint_spacing_m` with at least `min_clearance_m` to the
