@@ -281,7 +281,10 @@ pub struct Localization {
 #[derive(Debug, Clone)]
 struct Candidate {
     map_from_laser: Pose2,
+    /// The verifier's score once `settled`; before, only `score.score` is set, to an upper bound
+    /// of it ([`Verifier::score_bound`]).
     score: PoseScore,
+    settled: bool,
     method: PathName,
     covariance: Option<Matrix3<f64>>,
 }
@@ -397,6 +400,7 @@ impl MapIndex {
                 &mut candidates,
             );
             stats.refine_ms += elapsed_ms(t);
+            self.settle(scan, &mut candidates);
             if method == Method::Cif || self.confident(&candidates, stats.keypoints) {
                 stats.verified = candidates.len();
                 stats.total_ms = elapsed_ms(started);
@@ -436,6 +440,7 @@ impl MapIndex {
             PathName::Bnb,
             &mut candidates,
         );
+        self.settle(scan, &mut candidates);
         stats.refine_ms += elapsed_ms(t);
         stats.verified = candidates.len();
         stats.total_ms = elapsed_ms(started);
@@ -455,13 +460,38 @@ impl MapIndex {
             let Some(refined) = self.icp.refine(points, scan_features, &pose) else {
                 continue;
             };
-            let score = self.verifier.score(scan, &refined.map_from_laser);
+            let bound = self.verifier.score_bound(scan, &refined.map_from_laser);
             out.push(Candidate {
                 map_from_laser: refined.map_from_laser,
-                score,
+                score: PoseScore {
+                    hit_fraction: 0.0,
+                    through_wall_fraction: 0.0,
+                    laser_in_free_space: false,
+                    score: bound,
+                },
+                settled: false,
                 method,
                 covariance: refined.covariance,
             });
+        }
+    }
+
+    /// Verifies lazily: the full score (whose sphere tracing through free space is most of
+    /// verification's time) only for candidates that become the best or its runner-up. The others
+    /// keep an upper bound that no exact score exceeds, so the decision, the margin and every score
+    /// reported are those over exact scores (ties included: the bound never falls below its score).
+    fn settle(&self, scan: &Scan, candidates: &mut [Candidate]) {
+        loop {
+            let decision = self.decide(candidates);
+            let Some(i) = [decision.best, decision.runner_up]
+                .into_iter()
+                .flatten()
+                .find(|&i| !candidates[i].settled)
+            else {
+                return;
+            };
+            candidates[i].score = self.verifier.score(scan, &candidates[i].map_from_laser);
+            candidates[i].settled = true;
         }
     }
 
@@ -567,6 +597,10 @@ mod tests {
 
     /// An empty 6 x 4 m room: the map side only needs to exist, the candidates are made by hand.
     fn index() -> MapIndex {
+        MapIndex::build(&room(), &LocalizerConfig::default()).unwrap()
+    }
+
+    fn room() -> OccupancyGrid {
         let mut grid =
             OccupancyGrid::filled(130, 90, 0.05, pose2(-0.5, -0.5, 0.0), UNKNOWN).unwrap();
         for row in 0..90 {
@@ -581,7 +615,7 @@ mod tests {
                 }
             }
         }
-        MapIndex::build(&grid, &LocalizerConfig::default()).unwrap()
+        grid
     }
 
     fn candidate(x: f64, score: f64, method: PathName) -> Candidate {
@@ -593,9 +627,89 @@ mod tests {
                 laser_in_free_space: true,
                 score,
             },
+            settled: true,
             method,
             covariance: None,
         }
+    }
+
+    #[test]
+    fn lazy_verification_decides_as_full_verification() {
+        use rand::{Rng, SeedableRng};
+        let grid = room();
+        let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+        // A full-circle scan of the empty room: its 180-degree twin makes near-ties.
+        let scan = crate::triangles::virtual_scan(
+            &grid,
+            index.verifier.distances(),
+            &Point2::new(2.0, 1.5),
+            &TriangleConfig::default(),
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut left_unsettled = 0;
+        for round in 0..40 {
+            let poses: Vec<Pose2> = (0..12)
+                .map(|k| match k % 3 {
+                    // Near the truth and near its twin, and anywhere.
+                    0 => pose2(
+                        2.0 + rng.random_range(-0.3..0.3),
+                        1.5 + rng.random_range(-0.3..0.3),
+                        rng.random_range(-0.1..0.1),
+                    ),
+                    1 => pose2(
+                        4.0 + rng.random_range(-0.3..0.3),
+                        2.5 + rng.random_range(-0.3..0.3),
+                        std::f64::consts::PI + rng.random_range(-0.1..0.1),
+                    ),
+                    _ => pose2(
+                        rng.random_range(-0.5..6.5),
+                        rng.random_range(-0.5..4.5),
+                        rng.random_range(-3.2..3.2),
+                    ),
+                })
+                .collect();
+            let method = |k: usize| {
+                if (k + round).is_multiple_of(2) {
+                    PathName::Cif
+                } else {
+                    PathName::Bnb
+                }
+            };
+            let exact: Vec<Candidate> = poses
+                .iter()
+                .enumerate()
+                .map(|(k, p)| Candidate {
+                    map_from_laser: *p,
+                    score: index.verifier.score(&scan, p),
+                    settled: true,
+                    method: method(k),
+                    covariance: None,
+                })
+                .collect();
+            let mut lazy: Vec<Candidate> = exact
+                .iter()
+                .map(|c| Candidate {
+                    score: PoseScore {
+                        score: index.verifier.score_bound(&scan, &c.map_from_laser),
+                        ..c.score
+                    },
+                    settled: false,
+                    ..c.clone()
+                })
+                .collect();
+            index.settle(&scan, &mut lazy);
+            left_unsettled += lazy.iter().filter(|c| !c.settled).count();
+            let (a, b) = (index.decide(&exact), index.decide(&lazy));
+            assert_eq!(
+                (a.status, a.best, a.runner_up),
+                (b.status, b.best, b.runner_up)
+            );
+            for i in [a.best, a.runner_up].into_iter().flatten() {
+                assert_eq!(exact[i].score, lazy[i].score);
+            }
+            assert_eq!(index.confident(&exact, 12), index.confident(&lazy, 12));
+        }
+        assert!(left_unsettled > 100, "{left_unsettled}");
     }
 
     #[test]

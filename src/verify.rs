@@ -217,6 +217,44 @@ impl Verifier {
         }
     }
 
+    /// An upper bound of [`score`](Self::score)`(scan, map_from_laser).score` at a tenth of its cost:
+    /// the hit fraction when the laser is in free space (the score subtracts the through-wall penalty
+    /// from it), 0 otherwise (the score is 0 then too). No sphere tracing.
+    pub fn score_bound(&self, scan: &Scan, map_from_laser: &Pose2) -> f64 {
+        let c = &self.config;
+        let laser = Point2::from(map_from_laser.translation.vector);
+        let laser_in_free_space = self.in_free_space(&laser)
+            && self
+                .distances
+                .at_point(&laser)
+                .is_some_and(|d| d as f64 >= c.min_clearance_m);
+        if !laser_in_free_space {
+            return 0.0;
+        }
+        let laser_heading = heading(map_from_laser);
+        let (mut valid, mut hits) = (0usize, 0usize);
+        for i in 0..scan.len() {
+            let Some(r) = scan.valid_range(i) else {
+                continue;
+            };
+            valid += 1;
+            let a = scan.beam_angle(i) + laser_heading;
+            let end = laser + nalgebra::Vector2::new(a.cos(), a.sin()) * r;
+            if self
+                .distances
+                .at_point(&end)
+                .is_some_and(|d| d as f64 <= c.hit_distance_m)
+            {
+                hits += 1;
+            }
+        }
+        if valid == 0 {
+            0.0
+        } else {
+            hits as f64 / valid as f64
+        }
+    }
+
     /// Whether the laser may stand at a point: inside the grid and not in an occupied cell. Unknown
     /// cells are allowed: a map built by someone else often leaves the places a robot stood unknown
     /// (27 of the 292 reference poses of the Intel case are in unknown cells, some over 1 m from a
@@ -314,6 +352,7 @@ mod tests {
     use super::*;
     use crate::geometry::pose2;
     use crate::map::{Cell, FREE, OCCUPIED, UNKNOWN};
+    use rand::{Rng, SeedableRng};
 
     /// A 10 x 4 m room (walls one cell thick) with a short stub wall inside near one end, so it is not
     /// symmetric; unknown outside.
@@ -405,6 +444,33 @@ mod tests {
                 .laser_in_free_space
         );
         assert_eq!(verifier.score(&scan, &pose2(0.0, 2.0, 0.0)).score, 0.0);
+    }
+
+    #[test]
+    fn the_score_bound_is_the_hit_fraction_and_never_below_the_score() {
+        let grid = room();
+        let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
+        let scan = simulate(&grid, &pose2(6.5, 2.2, 0.3));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut penalised = 0;
+        for _ in 0..300 {
+            let pose = pose2(
+                rng.random_range(-1.0..11.0),
+                rng.random_range(-1.0..5.0),
+                rng.random_range(-3.2..3.2),
+            );
+            let score = verifier.score(&scan, &pose);
+            let bound = verifier.score_bound(&scan, &pose);
+            assert!(bound >= score.score, "{bound} < {score:?}");
+            if score.laser_in_free_space {
+                assert_eq!(bound, score.hit_fraction, "{score:?}");
+                penalised += usize::from(score.score < score.hit_fraction);
+            } else {
+                assert_eq!(bound, 0.0);
+            }
+        }
+        // The bound is loose exactly where beams cross walls, which random poses do often.
+        assert!(penalised > 50, "{penalised}");
     }
 
     #[test]
