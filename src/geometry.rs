@@ -80,6 +80,26 @@ pub fn voxel_filter(
         .collect()
 }
 
+/// [`fit_rigid_weighted`] for two equally weighted pairs, without a transcendental function: the
+/// rotation turns `source[1] - source[0]` onto `target[1] - target[0]`, its cosine and sine read off
+/// their dot and cross products, and the centroids fix the translation. The keypoint-pair matcher
+/// fits 10-40k of these per scan; `atan2` and two `sin_cos` each were a tenth of its time. `None`
+/// when either pair's points coincide.
+pub fn fit_rigid_pair(source: &[Point2<f64>; 2], target: &[Point2<f64>; 2]) -> Option<Pose2> {
+    let u = source[1] - source[0];
+    let v = target[1] - target[0];
+    let (dot, cross) = (u.dot(&v), u.perp(&v));
+    let norm = dot.hypot(cross);
+    if !norm.is_finite() || norm <= 1e-12 {
+        return None;
+    }
+    let rotation = nalgebra::UnitComplex::from_cos_sin_unchecked(dot / norm, cross / norm);
+    let mean_source = nalgebra::center(&source[0], &source[1]);
+    let mean_target = nalgebra::center(&target[0], &target[1]);
+    let translation = mean_target.coords - rotation * mean_source.coords;
+    Some(Isometry2::from_parts(translation.into(), rotation))
+}
+
 /// Translation [m] and absolute rotation [rad] between two poses of the same frames.
 pub fn pose_error(estimate: &Pose2, truth: &Pose2) -> (f64, f64) {
     let translation = (estimate.translation.vector - truth.translation.vector).norm();
@@ -215,6 +235,35 @@ mod tests {
         let fit = fit_rigid_weighted(&source, &target, &weights).unwrap();
         let (dt, dr) = pose_error(&fit, &map_from_scan);
         assert!(dt < 1e-9 && dr < 1e-9, "{dt} {dr}");
+    }
+
+    #[test]
+    fn pair_fit_is_the_weighted_fit_of_two_points() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        for _ in 0..1000 {
+            let truth = pose2(
+                rng.random_range(-50.0..50.0),
+                rng.random_range(-50.0..50.0),
+                rng.random_range(-3.2..3.2),
+            );
+            let source = [0, 1]
+                .map(|_| Point2::new(rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0)));
+            // Noisy targets: the two fits must agree on the least-squares answer, not only on exact data.
+            let target = source.map(|p| {
+                truth * p + Vector2::new(rng.random_range(-0.2..0.2), rng.random_range(-0.2..0.2))
+            });
+            let (Some(pair), Some(general)) = (
+                fit_rigid_pair(&source, &target),
+                fit_rigid_weighted(&source, &target, &[1.0, 1.0]),
+            ) else {
+                panic!("degenerate draw {source:?}");
+            };
+            let (dt, dr) = pose_error(&pair, &general);
+            assert!(dt < 1e-9 && dr < 1e-12, "{dt} {dr}");
+        }
+        let p = Point2::new(1.0, 2.0);
+        assert!(fit_rigid_pair(&[p, p], &[p, Point2::new(3.0, 2.0)]).is_none());
+        assert!(fit_rigid_pair(&[p, Point2::new(3.0, 2.0)], &[p, p]).is_none());
     }
 
     #[test]

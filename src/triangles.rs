@@ -33,12 +33,14 @@
 
 use crate::cif::{histogram_intersection, CifExtractor, Descriptor, DESCRIPTOR_LEN};
 use crate::error::ConfigError;
-use crate::geometry::{angle_distance, fit_rigid_weighted, floor_i64, wrap_angle, Pose2};
+use crate::geometry::{
+    angle_distance, fit_rigid_pair, fit_rigid_weighted, floor_i64, wrap_angle, Pose2,
+};
 use crate::keypoints::{KeypointDetector, KeypointKind};
 use crate::map::{CellState, DistanceField, OccupancyGrid};
 use crate::resample::Resampler;
 use crate::scan::Scan;
-use nalgebra::{Point2, Vector2};
+use nalgebra::{Point2, UnitComplex, Vector2};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::hash_map::Entry;
@@ -817,13 +819,12 @@ impl MapFeatures {
                             // No direction check after the fit: with two points its rotation is the
                             // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
                             // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
-                            let Some(map_from_laser) = fit_rigid_weighted(
+                            let Some(map_from_laser) = fit_rigid_pair(
                                 &[point(s), point(t)],
                                 &[
                                     self.keypoints[m[0]].position_m,
                                     self.keypoints[m[1]].position_m,
                                 ],
-                                &[1.0, 1.0],
                             ) else {
                                 return;
                             };
@@ -1032,7 +1033,7 @@ fn cluster(
     struct Tally {
         first: usize,
         translation: Vector2<f64>,
-        heading: f64,
+        rotation: UnitComplex<f64>,
         votes: usize,
         support: f64,
         /// The next cluster of the same grid cell, in creation order (`NONE` at the end).
@@ -1046,9 +1047,15 @@ fn cluster(
         HashMap::with_capacity_and_hasher(proposals.len(), Default::default());
     let mut tallies: Vec<Tally> = Vec::with_capacity(proposals.len());
     let max_distance_sq = c.cluster_distance_m * c.cluster_distance_m;
+    // Headings within the tolerance have a rotation between them whose cosine is at least the
+    // tolerance's: a dot product instead of an `atan2` per proposal.
+    let min_cos = c.cluster_angle_rad.cos();
+    let same_heading = |a: &UnitComplex<f64>, b: &UnitComplex<f64>| {
+        c.cluster_angle_rad >= PI || a.re * b.re + a.im * b.im >= min_cos
+    };
     for (i, p) in proposals.iter().enumerate() {
         let t = p.map_from_laser.translation.vector;
-        let heading = p.map_from_laser.rotation.angle();
+        let rotation = p.map_from_laser.rotation;
         let (kx, ky) = key(&t);
         let mut found = None;
         'search: for dx in -1..=1 {
@@ -1060,7 +1067,7 @@ fn cluster(
                 while h != NONE {
                     let q = &tallies[h as usize];
                     if (q.translation - t).norm_squared() <= max_distance_sq
-                        && angle_distance(q.heading, heading) <= c.cluster_angle_rad
+                        && same_heading(&q.rotation, &rotation)
                     {
                         found = Some(h as usize);
                         break 'search;
@@ -1089,7 +1096,7 @@ fn cluster(
                 tallies.push(Tally {
                     first: i,
                     translation: t,
-                    heading,
+                    rotation,
                     votes: 1,
                     support: p.score,
                     next: NONE,
