@@ -89,7 +89,7 @@ pub fn fit_rigid_pair(source: &[Point2<f64>; 2], target: &[Point2<f64>; 2]) -> O
     let u = source[1] - source[0];
     let v = target[1] - target[0];
     let (dot, cross) = (u.dot(&v), u.perp(&v));
-    let norm = dot.hypot(cross);
+    let norm = (dot * dot + cross * cross).sqrt();
     if !norm.is_finite() || norm <= 1e-12 {
         return None;
     }

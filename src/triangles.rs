@@ -752,6 +752,7 @@ impl MapFeatures {
         let tol = c.side_tolerance_m;
         let dtol = c.direction_tolerance_rad;
         let mut proposals: Vec<Proposal> = Vec::new();
+        let mut similarity = SimilarityMemo::new(scan_descriptors, &used, &self.keypoints);
 
         if c.use_triangles {
             for z in 2..used.len() {
@@ -775,6 +776,7 @@ impl MapFeatures {
                             scan_descriptors,
                             &ids,
                             &canon,
+                            &mut similarity,
                             &mut proposals,
                             &mut stats,
                         );
@@ -805,14 +807,7 @@ impl MapFeatures {
                             }
                             let m = pair.ends.map(|e| e as usize);
                             // Sec. 3.3: the descriptors decide how much a geometric match is worth.
-                            let score = 0.5
-                                * (histogram_intersection(
-                                    &scan_descriptors[s].histograms,
-                                    &self.keypoints[m[0]].histograms,
-                                ) + histogram_intersection(
-                                    &scan_descriptors[t].histograms,
-                                    &self.keypoints[m[1]].histograms,
-                                ));
+                            let score = 0.5 * (similarity.get(s, m[0]) + similarity.get(t, m[1]));
                             if score < c.min_pair_score {
                                 return;
                             }
@@ -854,6 +849,7 @@ impl MapFeatures {
         scan: &[Descriptor],
         ids: &[usize; 3],
         canon: &Canonical,
+        similarity: &mut SimilarityMemo,
         proposals: &mut Vec<Proposal>,
         stats: &mut HypothesisStats,
     ) {
@@ -913,12 +909,7 @@ impl MapFeatures {
                     // Sec. 3.3: the triangle's score is the histogram intersection of its three
                     // descriptor pairs (mean, so triangles and pairs share one scale).
                     let score = (0..3)
-                        .map(|k| {
-                            histogram_intersection(
-                                &scan[scan_ids[k]].histograms,
-                                &self.keypoints[map_ids[k]].histograms,
-                            )
-                        })
+                        .map(|k| similarity.get(scan_ids[k], map_ids[k]))
                         .sum::<f64>()
                         / 3.0;
                     proposals.push(Proposal {
@@ -994,6 +985,54 @@ impl TriangleRuns {
             Some(i) => self.starts[i] as usize..self.starts[i + 1] as usize,
             None => 0..0,
         }
+    }
+}
+
+/// The histogram intersections of the used scan keypoints with the map keypoints, each computed at
+/// its first use in a scan: a keypoint pair recurs in many matched triangles and pairs (on ACES about
+/// 30 thousand intersections per scan, 10-20 % of the hypothesis time).
+struct SimilarityMemo<'a> {
+    scan: &'a [Descriptor],
+    map: &'a [MapKeypoint],
+    /// Column of each scan descriptor in a block of `values` (`u32::MAX` for one not used).
+    column_of: Vec<u32>,
+    columns: usize,
+    /// Block of each map keypoint in `values`, `u32::MAX` until the keypoint is first matched: only
+    /// the keypoints a scan touches (a few thousand) get memory, which keeps it in cache on large maps.
+    block_of: Vec<u32>,
+    /// `columns` intersections per touched map keypoint, NaN until computed.
+    values: Vec<f64>,
+}
+
+impl<'a> SimilarityMemo<'a> {
+    fn new(scan: &'a [Descriptor], used: &[usize], map: &'a [MapKeypoint]) -> Self {
+        let mut column_of = vec![u32::MAX; scan.len()];
+        for (column, &s) in used.iter().enumerate() {
+            column_of[s] = column as u32;
+        }
+        Self {
+            scan,
+            map,
+            column_of,
+            columns: used.len(),
+            block_of: vec![u32::MAX; map.len()],
+            values: Vec::new(),
+        }
+    }
+
+    /// `histogram_intersection` of scan descriptor `s` (one of the used) and map keypoint `m`.
+    fn get(&mut self, s: usize, m: usize) -> f64 {
+        if self.block_of[m] == u32::MAX {
+            self.block_of[m] = (self.values.len() / self.columns) as u32;
+            self.values
+                .resize(self.values.len() + self.columns, f64::NAN);
+        }
+        let i = self.block_of[m] as usize * self.columns + self.column_of[s] as usize;
+        let slot = &mut self.values[i];
+        if slot.is_nan() {
+            *slot = histogram_intersection(&self.scan[s].histograms, &self.map[m].histograms);
+        }
+        *slot
     }
 }
 
