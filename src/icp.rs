@@ -573,19 +573,22 @@ impl NearestLookup {
             return None;
         }
         let (col, row) = (col as usize, row as usize);
-        let mut best: Option<(f64, usize)> = None;
+        let (mut best_d2, mut best) = (f64::INFINITY, u32::MAX);
+        // Neighbouring cells mostly share their point: one already measured cannot win again.
+        let mut previous = u32::MAX;
         for r in row - 1..=row + 1 {
             for &index in &self.nearest[r * self.width + col - 1..=r * self.width + col + 1] {
-                if index == u32::MAX {
+                if index == previous || index == u32::MAX {
                     continue;
                 }
+                previous = index;
                 let d2 = (points[index as usize] - q).norm_squared();
-                if best.is_none_or(|(b, i)| d2 < b || (d2 == b && (index as usize) < i)) {
-                    best = Some((d2, index as usize));
+                if d2 < best_d2 || (d2 == best_d2 && index < best) {
+                    (best_d2, best) = (d2, index);
                 }
             }
         }
-        best.map(|(_, i)| i)
+        (best != u32::MAX).then_some(best as usize)
     }
 }
 
