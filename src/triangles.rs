@@ -1048,24 +1048,37 @@ struct Proposal {
 
 /// Greedy clustering: best proposals first, each joins the first earlier cluster within the tolerances.
 /// Returns the best `max` clusters, ranked, and how many there were.
-fn cluster(
-    mut proposals: Vec<Proposal>,
-    c: &TriangleConfig,
-    max: usize,
-) -> (Vec<Hypothesis>, usize) {
-    // The key orders distinct proposals totally (equal keys mean equal correspondences, hence the same
-    // fit), so an unstable sort gives the stable sort's order without its buffer.
-    proposals.sort_unstable_by(|a, b| {
-        b.score.total_cmp(&a.score).then_with(|| {
-            let (ta, tb) = (
-                a.map_from_laser.translation.vector,
-                b.map_from_laser.translation.vector,
-            );
-            ta.x.total_cmp(&tb.x)
-                .then(ta.y.total_cmp(&tb.y))
-                .then(a.correspondences.cmp(&b.correspondences))
+fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hypothesis>, usize) {
+    // Order: score descending, then translation x, y and the correspondences. The key orders distinct
+    // proposals totally (equal keys mean equal correspondences, hence the same fit), so an unstable
+    // sort gives the stable sort's order. The sort moves 32-byte keys (`f64::total_cmp`'s integer
+    // form) and the proposals are gathered once: moving the 96-byte proposals through it took twice
+    // as long.
+    let total_order = |x: f64| {
+        let bits = x.to_bits() as i64;
+        bits ^ (((bits >> 63) as u64) >> 1) as i64
+    };
+    let mut keys: Vec<(i64, i64, i64, u32)> = proposals
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let t = p.map_from_laser.translation.vector;
+            (
+                !total_order(p.score),
+                total_order(t.x),
+                total_order(t.y),
+                i as u32,
+            )
+        })
+        .collect();
+    keys.sort_unstable_by(|a, b| {
+        (a.0, a.1, a.2).cmp(&(b.0, b.1, b.2)).then_with(|| {
+            proposals[a.3 as usize]
+                .correspondences
+                .cmp(&proposals[b.3 as usize].correspondences)
         })
     });
+    let proposals: Vec<Proposal> = keys.iter().map(|k| proposals[k.3 as usize]).collect();
     let cell = c.cluster_distance_m.max(1e-3);
     let key = |t: &Vector2<f64>| (floor_i64(t.x / cell), floor_i64(t.y / cell));
     /// A cluster while proposals are assigned: its first (best) proposal and the tallies.
