@@ -9,7 +9,7 @@
 //! first-order estimate for ICP).
 
 use crate::error::ConfigError;
-use crate::geometry::{pose2, voxel_filter, Pose2};
+use crate::geometry::{floor_i64, pose2, voxel_filter, Pose2};
 use crate::map::{distance_transform_1d, Scratch};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, Point2, Vector2, Vector3};
@@ -160,7 +160,7 @@ pub struct IcpMap {
     tree: ImmutableKdTree<f64, 2>,
     lookup: Option<NearestLookup>,
     features: Vec<Feature>,
-    feature_tree: Option<ImmutableKdTree<f64, 2>>,
+    feature_grid: Option<FeatureGrid>,
     config: IcpConfig,
 }
 
@@ -236,13 +236,7 @@ impl IcpMap {
                     .then(|| eig.eigenvectors.column(small).into_owned().normalize())
             })
             .collect();
-        let feature_tree = (!features.is_empty()).then(|| {
-            let coords: Vec<[f64; 2]> = features
-                .iter()
-                .map(|f| [f.position.x, f.position.y])
-                .collect();
-            ImmutableKdTree::new_from_slice(&coords)
-        });
+        let feature_grid = FeatureGrid::build(&features, config.feature_radius_m);
         let lookup = (config.lookup_cell_m > 0.0)
             .then(|| {
                 NearestLookup::build(
@@ -261,7 +255,7 @@ impl IcpMap {
             tree,
             lookup,
             features,
-            feature_tree,
+            feature_grid,
             config,
         })
     }
@@ -422,15 +416,13 @@ impl IcpMap {
                 }
             }
         }
-        if let (Some(tree), true) = (&self.feature_tree, c.feature_gain > 0.0) {
-            let r2 = c.feature_radius_m * c.feature_radius_m;
+        if let (Some(grid), true) = (&self.feature_grid, c.feature_gain > 0.0) {
             for f in scan_features {
                 let q = transform(&f.position);
-                let nearest = tree.nearest_one::<SquaredEuclidean>(&[q.x, q.y]);
-                if nearest.distance > r2 {
+                let Some(nearest) = grid.nearest_within(&q, &self.features) else {
                     continue;
-                }
-                let target = &self.features[nearest.item as usize];
+                };
+                let target = &self.features[nearest];
                 if target.descriptor.len() != f.descriptor.len() {
                     continue;
                 }
@@ -592,6 +584,101 @@ impl NearestLookup {
     }
 }
 
+/// The map keypoints bucketed in square cells of the feature radius: the nearest within the radius
+/// is in the 3 x 3 cells around a query, a few reads instead of a k-d tree descent per scan keypoint
+/// and iteration (the descent was 5 % of the fast path on Intel).
+struct FeatureGrid {
+    min_corner: Point2<f64>,
+    cell_m: f64,
+    width: usize,
+    height: usize,
+    /// Cell `i` holds `items[starts[i]..starts[i + 1]]`, feature indices in increasing order.
+    starts: Vec<u32>,
+    items: Vec<u32>,
+}
+
+impl FeatureGrid {
+    /// `None` without features, with a radius that is not positive, or when the grid would not fit
+    /// in memory (features spread over an absurd extent).
+    fn build(features: &[Feature], radius_m: f64) -> Option<Self> {
+        if features.is_empty()
+            || features.len() >= u32::MAX as usize
+            || radius_m.is_nan()
+            || radius_m <= 0.0
+        {
+            return None;
+        }
+        let finite = |f: &&Feature| f.position.x.is_finite() && f.position.y.is_finite();
+        let (mut lo, mut hi) = (
+            Point2::new(f64::MAX, f64::MAX),
+            Point2::new(f64::MIN, f64::MIN),
+        );
+        for f in features.iter().filter(finite) {
+            lo = Point2::new(lo.x.min(f.position.x), lo.y.min(f.position.y));
+            hi = Point2::new(hi.x.max(f.position.x), hi.y.max(f.position.y));
+        }
+        if lo.x > hi.x {
+            return None;
+        }
+        let width = ((hi.x - lo.x) / radius_m) as usize + 1;
+        let height = ((hi.y - lo.y) / radius_m) as usize + 1;
+        let cells = width.checked_mul(height).filter(|&n| n < 50_000_000)?;
+        let cell_of = |p: &Point2<f64>| {
+            let col = ((p.x - lo.x) / radius_m) as usize;
+            let row = ((p.y - lo.y) / radius_m) as usize;
+            row.min(height - 1) * width + col.min(width - 1)
+        };
+        let mut starts = vec![0u32; cells + 1];
+        for f in features.iter().filter(finite) {
+            starts[cell_of(&f.position) + 1] += 1;
+        }
+        for i in 1..starts.len() {
+            starts[i] += starts[i - 1];
+        }
+        let mut next = starts.clone();
+        let mut items = vec![0u32; starts[cells] as usize];
+        for (i, f) in features.iter().enumerate().filter(|(_, f)| finite(f)) {
+            let cell = cell_of(&f.position);
+            items[next[cell] as usize] = i as u32;
+            next[cell] += 1;
+        }
+        Some(Self {
+            min_corner: lo,
+            cell_m: radius_m,
+            width,
+            height,
+            starts,
+            items,
+        })
+    }
+
+    /// The feature nearest to `q` among those within the radius (the lowest index on a tie).
+    fn nearest_within(&self, q: &Point2<f64>, features: &[Feature]) -> Option<usize> {
+        let col = floor_i64((q.x - self.min_corner.x) / self.cell_m);
+        let row = floor_i64((q.y - self.min_corner.y) / self.cell_m);
+        let (w, h) = (self.width as i64, self.height as i64);
+        if col < -1 || row < -1 || col > w || row > h {
+            return None;
+        }
+        let r2 = self.cell_m * self.cell_m;
+        let mut best: Option<(f64, u32)> = None;
+        for r in (row - 1).max(0)..=(row + 1).min(h - 1) {
+            for c in (col - 1).max(0)..=(col + 1).min(w - 1) {
+                let cell = (r * w + c) as usize;
+                let range = self.starts[cell] as usize..self.starts[cell + 1] as usize;
+                for &i in &self.items[range] {
+                    let d = features[i as usize].position - q;
+                    let d2 = d.x * d.x + d.y * d.y;
+                    if d2 <= r2 && best.is_none_or(|(b, j)| d2 < b || (d2 == b && i < j)) {
+                        best = Some((d2, i));
+                    }
+                }
+            }
+        }
+        best.map(|(_, i)| i as usize)
+    }
+}
+
 /// Cauchy kernel weight for residual `r` at scale `s`.
 fn cauchy(r: f64, s: f64) -> f64 {
     1.0 / (1.0 + (r / s) * (r / s))
@@ -636,6 +723,35 @@ mod tests {
             }
         }
         points
+    }
+
+    #[test]
+    fn feature_grid_finds_the_nearest_feature_within_the_radius() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let features: Vec<Feature> = (0..400)
+            .map(|_| Feature {
+                position: Point2::new(rng.random_range(-20.0..5.0), rng.random_range(3.0..9.0)),
+                descriptor: vec![],
+            })
+            .collect();
+        let radius = 0.5;
+        let grid = FeatureGrid::build(&features, radius).unwrap();
+        let mut found = 0;
+        for _ in 0..5000 {
+            let q = Point2::new(rng.random_range(-22.0..7.0), rng.random_range(1.0..11.0));
+            let brute = features
+                .iter()
+                .enumerate()
+                .map(|(i, f)| ((f.position - q).norm_squared(), i))
+                .filter(|&(d2, _)| d2 <= radius * radius)
+                .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+                .map(|(_, i)| i);
+            assert_eq!(grid.nearest_within(&q, &features), brute, "{q}");
+            found += usize::from(brute.is_some());
+        }
+        assert!(found > 500, "{found}");
+        assert!(FeatureGrid::build(&[], radius).is_none());
+        assert!(FeatureGrid::build(&features, 0.0).is_none());
     }
 
     #[test]
