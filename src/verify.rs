@@ -152,11 +152,7 @@ impl Verifier {
     pub fn score(&self, scan: &Scan, map_from_laser: &Pose2) -> PoseScore {
         let c = &self.config;
         let laser = Point2::from(map_from_laser.translation.vector);
-        let laser_in_free_space = self.in_free_space(&laser)
-            && self
-                .distances
-                .at_point(&laser)
-                .is_some_and(|d| d as f64 >= c.min_clearance_m);
+        let laser_in_free_space = self.laser_may_stand(&laser);
         let (mut valid, mut hits, mut checked, mut through) = (0usize, 0usize, 0usize, 0usize);
         let step_min = 0.5 * self.grid.resolution_m();
         let laser_heading = heading(map_from_laser);
@@ -167,12 +163,7 @@ impl Verifier {
             valid += 1;
             let a = scan.beam_angle(i) + laser_heading;
             let direction = nalgebra::Vector2::new(a.cos(), a.sin());
-            let end = laser + direction * r;
-            if self
-                .distances
-                .at_point(&end)
-                .is_some_and(|d| d as f64 <= c.hit_distance_m)
-            {
+            if self.is_hit(&(laser + direction * r)) {
                 hits += 1;
             }
             if r > c.max_check_range_m || r <= c.through_wall_margin_m {
@@ -221,14 +212,8 @@ impl Verifier {
     /// the hit fraction when the laser is in free space (the score subtracts the through-wall penalty
     /// from it), 0 otherwise (the score is 0 then too). No sphere tracing.
     pub fn score_bound(&self, scan: &Scan, map_from_laser: &Pose2) -> f64 {
-        let c = &self.config;
         let laser = Point2::from(map_from_laser.translation.vector);
-        let laser_in_free_space = self.in_free_space(&laser)
-            && self
-                .distances
-                .at_point(&laser)
-                .is_some_and(|d| d as f64 >= c.min_clearance_m);
-        if !laser_in_free_space {
+        if !self.laser_may_stand(&laser) {
             return 0.0;
         }
         let laser_heading = heading(map_from_laser);
@@ -239,12 +224,7 @@ impl Verifier {
             };
             valid += 1;
             let a = scan.beam_angle(i) + laser_heading;
-            let end = laser + nalgebra::Vector2::new(a.cos(), a.sin()) * r;
-            if self
-                .distances
-                .at_point(&end)
-                .is_some_and(|d| d as f64 <= c.hit_distance_m)
-            {
+            if self.is_hit(&(laser + nalgebra::Vector2::new(a.cos(), a.sin()) * r)) {
                 hits += 1;
             }
         }
@@ -253,6 +233,23 @@ impl Verifier {
         } else {
             hits as f64 / valid as f64
         }
+    }
+
+    /// Whether the laser may stand at `laser` for scoring: in free space and at least
+    /// `min_clearance_m` from a wall.
+    fn laser_may_stand(&self, laser: &Point2<f64>) -> bool {
+        self.in_free_space(laser)
+            && self
+                .distances
+                .at_point(laser)
+                .is_some_and(|d| d as f64 >= self.config.min_clearance_m)
+    }
+
+    /// Whether a beam's endpoint (map frame) lies within `hit_distance_m` of an occupied cell.
+    fn is_hit(&self, end: &Point2<f64>) -> bool {
+        self.distances
+            .at_point(end)
+            .is_some_and(|d| d as f64 <= self.config.hit_distance_m)
     }
 
     /// Whether the laser may stand at a point: inside the grid and not in an occupied cell. Unknown
