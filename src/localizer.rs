@@ -6,7 +6,7 @@
 use crate::bnb::{BnbConfig, BnbMatcher};
 use crate::cif::{CifConfig, CifExtractor};
 use crate::error::ConfigError;
-use crate::geometry::Pose2;
+use crate::geometry::{heading, pose2, Pose2};
 use crate::icp::{Feature, IcpConfig, IcpMap};
 use crate::keypoints::{KeypointConfig, KeypointDetector};
 use crate::map::OccupancyGrid;
@@ -39,6 +39,17 @@ pub struct LayeringConfig {
     /// A near-tie (margin below `verify.min_margin`) is still `localized` when its margin reaches this
     /// and both paths reached the best pose but not the runner-up.
     pub agreed_min_margin: f64,
+    /// When set, a `localized` answer's pose is polished: a hill climb of the verifier's hit
+    /// fraction in steps of 0.05 m and 0.5 degrees (then halved once) from the refined pose, taken
+    /// when the verifier's score rises by at least this (the decision is not retaken). ICP's optimum
+    /// can sit away from the verifier's (clutter pulls it): on case intel query 66 ICP started at the
+    /// truth converges 3.2 degrees off, where the verifier scores 0.656 against 0.772 at the truth.
+    /// Default 0.05. Measured 2026-12-15 (`auto`): on the report's queries one wrong answer became
+    /// right (that query) and none moved the other way, and the median / p95 error of the right ones
+    /// went from 0.047 m / 0.44 deg and 0.135 m / 1.35 deg to 0.048 / 0.41 and 0.126 / 1.23; on
+    /// every 5th (566) and every 7th (203) query one wrong answer each became right (a corridor
+    /// query) and nothing else moved; no measurable time. `None` turns it off.
+    pub polish_min_gain: Option<f64>,
 }
 
 impl Default for LayeringConfig {
@@ -84,6 +95,7 @@ impl Default for LayeringConfig {
             // Every 5th localizable query of the five corrected logs and the two cases: 79.9 -> 81.3 %
             // correct, 1.2 -> 1.6 % wrong; confirmed on every 7th without those (78.3 -> 80.4 %, 1.5 -> 1.8 %).
             agreed_min_margin: 0.02,
+            polish_min_gain: Some(0.05),
         }
     }
 }
@@ -292,6 +304,14 @@ struct Candidate {
 impl MapIndex {
     /// Builds everything a query needs from the map, once.
     pub fn build(grid: &OccupancyGrid, config: &LocalizerConfig) -> Result<Self, ConfigError> {
+        if let Some(gain) = config.layering.polish_min_gain {
+            if !(gain.is_finite() && gain >= 0.0) {
+                return Err(ConfigError {
+                    field: "polish_min_gain",
+                    message: format!("must be a finite number >= 0, got {gain}"),
+                });
+            }
+        }
         let resampler = Resampler::new(config.resample)?;
         let detector = KeypointDetector::new(config.keypoints)?;
         let extractor = CifExtractor::new(config.cif)?;
@@ -357,7 +377,7 @@ impl MapIndex {
         };
         if stats.valid_beams < self.layering.min_valid_beams {
             stats.total_ms = elapsed_ms(started);
-            return self.answer(&[], stats);
+            return self.answer(scan, &[], stats);
         }
         let t = Instant::now();
         let polylines = self.resampler.resample(scan);
@@ -404,7 +424,7 @@ impl MapIndex {
             if method == Method::Cif || self.confident(&candidates, stats.keypoints) {
                 stats.verified = candidates.len();
                 stats.total_ms = elapsed_ms(started);
-                return self.answer(&candidates, stats);
+                return self.answer(scan, &candidates, stats);
             }
         } else {
             stats.features_ms = elapsed_ms(t);
@@ -444,7 +464,7 @@ impl MapIndex {
         stats.refine_ms += elapsed_ms(t);
         stats.verified = candidates.len();
         stats.total_ms = elapsed_ms(started);
-        self.answer(&candidates, stats)
+        self.answer(scan, &candidates, stats)
     }
 
     fn refine_and_verify(
@@ -474,6 +494,42 @@ impl MapIndex {
                 covariance: refined.covariance,
             });
         }
+    }
+
+    /// The polished candidate (see `LayeringConfig::polish_min_gain`), `None` when the climb does not
+    /// gain `min_gain` in the verifier's score.
+    fn polish(&self, scan: &Scan, best: &Candidate, min_gain: f64) -> Option<Candidate> {
+        let bound = |p: &Pose2| self.verifier.score_bound(scan, p);
+        let (mut pose, mut value) = (best.map_from_laser, bound(&best.map_from_laser));
+        for (step_m, step_rad) in [(0.05, 0.5f64.to_radians()), (0.025, 0.25f64.to_radians())] {
+            for _ in 0..20 {
+                let (x, y, t) = (pose.translation.x, pose.translation.y, heading(&pose));
+                let Some((next, next_value)) = [
+                    (step_m, 0.0, 0.0),
+                    (-step_m, 0.0, 0.0),
+                    (0.0, step_m, 0.0),
+                    (0.0, -step_m, 0.0),
+                    (0.0, 0.0, step_rad),
+                    (0.0, 0.0, -step_rad),
+                ]
+                .into_iter()
+                .map(|(dx, dy, dt)| {
+                    let p = pose2(x + dx, y + dy, t + dt);
+                    (p, bound(&p))
+                })
+                .filter(|&(_, v)| v > value)
+                .max_by(|a, b| a.1.total_cmp(&b.1)) else {
+                    break;
+                };
+                (pose, value) = (next, next_value);
+            }
+        }
+        let score = self.verifier.score(scan, &pose);
+        (score.score >= best.score.score + min_gain).then(|| Candidate {
+            map_from_laser: pose,
+            score,
+            ..best.clone()
+        })
     }
 
     /// Verifies lazily: the full score (whose sphere tracing through free space is most of
@@ -557,9 +613,17 @@ impl MapIndex {
             })
     }
 
-    fn answer(&self, candidates: &[Candidate], stats: LocalizeStats) -> Localization {
+    fn answer(&self, scan: &Scan, candidates: &[Candidate], stats: LocalizeStats) -> Localization {
         let decision = self.decide(candidates);
-        let best = decision.best.map(|i| &candidates[i]);
+        let polished = match (
+            decision.status,
+            decision.best,
+            self.layering.polish_min_gain,
+        ) {
+            (Status::Localized, Some(i), Some(gain)) => self.polish(scan, &candidates[i], gain),
+            _ => None,
+        };
+        let best = polished.as_ref().or(decision.best.map(|i| &candidates[i]));
         let runner_up = decision.runner_up.map(|i| RunnerUp {
             map_from_laser: candidates[i].map_from_laser,
             score: candidates[i].score.score,
@@ -713,6 +777,38 @@ mod tests {
     }
 
     #[test]
+    fn polish_climbs_to_the_verifiers_optimum_only_for_a_real_gain() {
+        let grid = room();
+        let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+        let truth = pose2(2.0, 1.5, 0.0);
+        let scan = crate::triangles::virtual_scan(
+            &grid,
+            index.verifier.distances(),
+            &Point2::from(truth.translation.vector),
+            &TriangleConfig::default(),
+        );
+        let off = pose2(2.12, 1.42, 2f64.to_radians());
+        let start = Candidate {
+            map_from_laser: off,
+            score: index.verifier.score(&scan, &off),
+            settled: true,
+            method: PathName::Cif,
+            covariance: None,
+        };
+        let polished = index.polish(&scan, &start, 0.05).expect("a clear gain");
+        let (before, _) = crate::geometry::pose_error(&off, &truth);
+        let (after, rotation) = crate::geometry::pose_error(&polished.map_from_laser, &truth);
+        assert!(
+            after < before / 2.0 && rotation < 1f64.to_radians(),
+            "{after} {rotation}"
+        );
+        assert!(polished.score.score >= start.score.score + 0.05);
+        // At the optimum there is nothing to gain.
+        assert!(index.polish(&scan, &polished, 0.05).is_none());
+        assert!(index.polish(&scan, &start, 1.0).is_none());
+    }
+
+    #[test]
     fn a_near_tie_is_localized_only_when_both_paths_agree_on_the_best_alone() {
         let index = index();
         let (cif, bnb) = (PathName::Cif, PathName::Bnb);
@@ -755,8 +851,20 @@ mod tests {
         assert!(!index.confident(&low, 9));
         let close = [candidate(1.0, 0.75, cif), candidate(4.0, 0.6, cif)];
         assert!(!index.confident(&close, 12));
-        let answer = index.answer(&agreed_best, LocalizeStats::default());
+        let no_beams = Scan {
+            stamp_s: 0.0,
+            angle_min_rad: 0.0,
+            angle_increment_rad: 0.01,
+            range_min_m: 0.0,
+            range_max_m: 10.0,
+            ranges_m: vec![],
+        };
+        let answer = index.answer(&no_beams, &agreed_best, LocalizeStats::default());
         assert!(answer.paths_agree);
-        assert!(!index.answer(&clear, LocalizeStats::default()).paths_agree);
+        assert!(
+            !index
+                .answer(&no_beams, &clear, LocalizeStats::default())
+                .paths_agree
+        );
     }
 }
