@@ -497,7 +497,8 @@ impl MapIndex {
     }
 
     /// The polished candidate (see `LayeringConfig::polish_min_gain`), `None` when the climb does not
-    /// gain `min_gain` in the verifier's score.
+    /// gain `min_gain` in the verifier's score. Its covariance stays ICP's at the refined pose, a few
+    /// centimetres or tenths of a degree away.
     fn polish(&self, scan: &Scan, best: &Candidate, min_gain: f64) -> Option<Candidate> {
         let bound = |p: &Pose2| self.verifier.score_bound(scan, p);
         let (mut pose, mut value) = (best.map_from_laser, bound(&best.map_from_laser));

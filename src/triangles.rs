@@ -1052,8 +1052,7 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
     // Order: score descending, then translation x, y and the correspondences. The key orders distinct
     // proposals totally (equal keys mean equal correspondences, hence the same fit), so an unstable
     // sort gives the stable sort's order. The sort moves 32-byte keys (`f64::total_cmp`'s integer
-    // form) and the proposals are gathered once: moving the 96-byte proposals through it took twice
-    // as long.
+    // form) instead of the 96-byte proposals, which are gathered once afterwards.
     let total_order = |x: f64| {
         let bits = x.to_bits() as i64;
         bits ^ (((bits >> 63) as u64) >> 1) as i64
