@@ -153,7 +153,8 @@ pub struct Feature {
     pub descriptor: Vec<f64>,
 }
 
-/// The map side of ICP, built once per map: k-d trees over occupied points and over map keypoints.
+/// The map side of ICP, built once per map: a k-d tree and a nearest-point lookup grid over the
+/// occupied points, and a grid of the map keypoints.
 pub struct IcpMap {
     points: Vec<Point2<f64>>,
     normals: Vec<Option<Vector2<f64>>>,

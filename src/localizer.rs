@@ -245,7 +245,8 @@ pub struct LocalizeStats {
     pub cif_hypotheses: usize,
     /// Branch-and-bound candidates returned.
     pub bnb_candidates: usize,
-    /// Candidates refined by ICP and verified.
+    /// Candidates refined by ICP and scored: each gets its score's bound, the best and its
+    /// runner-up the full verification.
     pub verified: usize,
     /// Whether the fallback ran.
     pub fallback_ran: bool,
