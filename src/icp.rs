@@ -50,6 +50,12 @@ pub struct IcpConfig {
     /// correspondence search (an exact distance transform that keeps the nearest point of each cell;
     /// the point returned is the nearest to the cell's centre, at most half a cell diagonal from the
     /// exact one). 0 uses the k-d tree. Default 0.05 m, the resolution of the maps we see.
+    ///
+    /// The query searches the 3 x 3 cells around the point's cell. Tried 2026-12-15: the 2 x 2 cells
+    /// whose centres surround the point changed 3 outcomes of every 5th query (566; in `auto` one
+    /// more right and one fewer wrong); refinement took 0.82-0.88x the time in the first of two
+    /// alternating runs and 0.91-1.22x in the second, so its gain is unproven. The point's cell
+    /// alone (refinement 0.67x) made 6 more answers of every 5th query wrong, mostly freiburg-079.
     pub lookup_cell_m: f64,
     /// Lookup grids of more cells than this are not built (the k-d tree answers instead).
     pub max_lookup_cells: usize,

@@ -23,6 +23,17 @@ use std::time::Instant;
 #[serde(default, deny_unknown_fields)]
 pub struct LayeringConfig {
     /// Hypotheses of the fast path refined by ICP and verified, best first.
+    ///
+    /// Measured and not adopted (2026-12-15):
+    /// - Refining 12 more in `auto` before the fallback (on some ACES queries a pose near the
+    ///   truth ranks below the 12th: query 204's 16th): the whole ACES case stayed at 76.9 % right, Intel gained a wrong answer (0.7 to
+    ///   1.0 %), and the fallback's queries took longer.
+    /// - A cascade: triangle hypotheses alone (no pairs), the best 4 refined, the same accept
+    ///   tiers, before the full fast path. `auto`'s median fell to 0.4x and `cif`'s to 0.56x on the
+    ///   report's queries (two workers), but `auto` went from 1.2 to 2.1 % wrong: with 4 candidates a
+    ///   wrong best often has no distinct runner-up, so its margin is its whole score. Held to a
+    ///   score of 0.85 the cascade would have answered 90 of the 422 alone (none wrong), too few to
+    ///   move the median.
     pub max_cif_hypotheses: usize,
     /// Candidates of branch and bound refined and verified.
     pub max_bnb_candidates: usize,
@@ -49,6 +60,12 @@ pub struct LayeringConfig {
     /// went from 0.047 m / 0.44 deg and 0.135 m / 1.35 deg to 0.048 / 0.41 and 0.126 / 1.23; on
     /// every 5th (566) and every 7th (203) query one wrong answer each became right (a corridor
     /// query) and nothing else moved; no measurable time. `None` turns it off.
+    ///
+    /// Climbing on the full score the 4 best distinct candidates of an answer that is not
+    /// `localized`, then deciding again (2026-12-15, the whole cases), took ACES from 76.9 / 1.9 % to
+    /// 79.8 / 3.8 % and Intel from 95.9 / 0.7 to 96.6 / 0.7: a climb raises every score by
+    /// 0.03-0.15, and it lifted ACES query 204's wrong best (the truth never proposed) from 0.41 to
+    /// 0.56, level with query 91's right one at 0.57. Not adopted.
     pub polish_min_gain: Option<f64>,
 }
 

@@ -82,7 +82,12 @@ pub struct TriangleConfig {
     pub side_tolerance_m: f64,
     /// Largest difference of a keypoint direction between scan and map, in the triangle's or pair's own
     /// frame [rad]. Default 20 degrees (Intel sweep: 10 / 15 / 20 degrees put a correct pose first for
-    /// 67.8 / 72.9 / 75.0 % of the queries).
+    /// 67.8 / 72.9 / 75.0 % of the queries). Pair proposals are 99 % of the proposals on ACES (60
+    /// queries of the corrected log, 2026-12-15: a median 16,400 per scan against 120 from triangles)
+    /// and most of the hypotheses' time. A tighter tolerance for pairs alone of 14 / 10 / 7 degrees
+    /// cut them to 0.49 / 0.26 / 0.13x and the hypotheses' time to 0.54 / 0.43 / 0.31x, but on the
+    /// ACES case's queries left a pose within 1 m / 10 degrees of the truth among the 12 refined for
+    /// 95 / 92 / 88 of them instead of 101.
     pub direction_tolerance_rad: f64,
     /// Map triangles: at most this many triangles per viewpoint, taken from its keypoints nearest the
     /// viewpoint (a real scan sees mostly near keypoints). Bounds the index. Default 1000 (Intel: half the
@@ -103,7 +108,8 @@ pub struct TriangleConfig {
     /// A matched pair proposes only when the mean histogram intersection of its two descriptor pairs
     /// reaches this: a speed knob. Default 0 (every geometric match proposes). 0.5 on the report's
     /// 422 queries: hypotheses 0.7x, `auto` 85.3 % right / 1.4 % wrong as at 0, but 39 outcomes of
-    /// `auto` and `cif` changed both ways; 0.6: 84.4 / 1.7 %.
+    /// `auto` and `cif` changed both ways; 0.6: 84.4 / 1.7 %. 0.4 (2026-12-15, two workers): `auto`
+    /// 85.5 / 1.4 % against 85.5 / 1.2 %, `cif` 73.5 / 5.0 against 73.9 / 4.5, `cif` median 0.89x.
     pub min_pair_score: f64,
     /// Hypotheses closer than this in translation [m] (and `cluster_angle_rad` in heading) are one.
     /// Default 0.3.
