@@ -239,6 +239,11 @@ fn describe(value: &Yaml) -> String {
         Yaml::Integer(i) => i.to_string(),
         Yaml::String(s) => format!("\"{s}\""),
         Yaml::Boolean(b) => b.to_string(),
+        // The elements, so that `[nan, 0, 0]` reads as what it is, not as "a list of 3".
+        Yaml::Array(a) if a.len() <= 8 => {
+            let items: Vec<String> = a.iter().map(describe).collect();
+            format!("[{}]", items.join(", "))
+        }
         Yaml::Array(a) => format!("a list of {}", a.len()),
         Yaml::Hash(_) => "a mapping".into(),
         Yaml::Null => "nothing".into(),

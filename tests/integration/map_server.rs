@@ -253,6 +253,10 @@ fn missing_and_invalid_keys() {
             "{to}: {err}"
         );
     }
+    // The message shows the list as written, so a non-finite element is visible.
+    fs::write(&yaml, base.replace("[0, 0, 0]", "[.nan, 0, 0]")).unwrap();
+    let message = read_metadata(&yaml).unwrap_err().to_string();
+    assert!(message.contains("got [.nan, 0, 0]"), "{message}");
     fs::write(&yaml, "").unwrap();
     assert!(matches!(
         read_metadata(&yaml).unwrap_err().kind,
