@@ -34,6 +34,12 @@ pub struct LayeringConfig {
     ///   wrong best often has no distinct runner-up, so its margin is its whole score. Held to a
     ///   score of 0.85 the cascade would have answered 90 of the 422 alone (none wrong), too few to
     ///   move the median.
+    /// - 8 instead of 12: the fast path's stages took 0.79x the time, but `auto` lost 2 right
+    ///   answers and `cif` went from 73.9 / 4.5 % to 72.5 / 5.2 % on the report's queries.
+    /// - Refining all 12 on voxel-filtered points (0.2 m) and again on all points only when a
+    ///   candidate becomes the best or the runner-up: refinement proper took 0.6x the time, but
+    ///   the re-refinements gave it back (the fast path's total was unchanged back to back), and
+    ///   outcomes moved both ways.
     pub max_cif_hypotheses: usize,
     /// Candidates of branch and bound refined and verified.
     pub max_bnb_candidates: usize,
@@ -65,7 +71,9 @@ pub struct LayeringConfig {
     /// `localized`, then deciding again (2026-12-15, the whole cases), took ACES from 76.9 / 1.9 % to
     /// 79.8 / 3.8 % and Intel from 95.9 / 0.7 to 96.6 / 0.7: a climb raises every score by
     /// 0.03-0.15, and it lifted ACES query 204's wrong best (the truth never proposed) from 0.41 to
-    /// 0.56, level with query 91's right one at 0.57. Not adopted.
+    /// 0.56, level with query 91's right one at 0.57. Not adopted. Those climbs moved the poses by
+    /// at most 0.2 m and 1.5 degrees: the full score is jagged at that scale (which beams graze a
+    /// wall cell), so on ACES the 0.08 margin sits at the score's own noise.
     pub polish_min_gain: Option<f64>,
 }
 
