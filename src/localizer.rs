@@ -34,7 +34,7 @@ pub struct LayeringConfig {
     ///   wrong best often has no distinct runner-up, so its margin is its whole score. Held to a
     ///   score of 0.85 the cascade would have answered 90 of the 422 alone (none wrong), too few to
     ///   move the median.
-    /// - 8 instead of 12: the fast path's stages took 0.79x the time, but `auto` lost 2 right
+    /// - 8 instead of 12: the queries the fast path answered took 0.79x the time, but `auto` lost 2 right
     ///   answers and `cif` went from 73.9 / 4.5 % to 72.5 / 5.2 % on the report's queries.
     /// - Refining all 12 on voxel-filtered points (0.2 m) and again on all points only when a
     ///   candidate becomes the best or the runner-up: refinement proper took 0.6x the time, but
