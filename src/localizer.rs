@@ -73,7 +73,11 @@ pub struct LayeringConfig {
     /// 0.03-0.15, and it lifted ACES query 204's wrong best (the truth never proposed) from 0.41 to
     /// 0.56, level with query 91's right one at 0.57. Not adopted. Those climbs moved the poses by
     /// at most 0.2 m and 1.5 degrees: the full score is jagged at that scale (which beams graze a
-    /// wall cell), so on ACES the 0.08 margin sits at the score's own noise.
+    /// wall cell), so on ACES the 0.08 margin sits at the score's own noise: moves of 2.5 cm or
+    /// 0.25 degrees change a right answer's score by a standard deviation of 0.019 on the Intel
+    /// case and 0.025 on ACES. Deciding on the mean score over the pose and its six such
+    /// neighbours (or at 5 cm / 0.5 degrees) changed 3 (4) outcomes of the whole cases, one more
+    /// right for one (two) fewer: the noise is not what loses ACES.
     pub polish_min_gain: Option<f64>,
 }
 
