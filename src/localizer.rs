@@ -76,8 +76,8 @@ pub struct LayeringConfig {
     /// wall cell), so on ACES the 0.08 margin sits at the score's own noise: moves of 2.5 cm or
     /// 0.25 degrees change a right answer's score by a standard deviation of 0.019 on the Intel
     /// case and 0.025 on ACES. Deciding on the mean score over the pose and its six such
-    /// neighbours (or at 5 cm / 0.5 degrees) changed 3 (4) outcomes of the whole cases, one more
-    /// right for one (two) fewer: the noise is not what loses ACES.
+    /// neighbours (or at 5 cm / 0.5 degrees) changed 3 (4) outcomes of the whole cases: one right
+    /// answer more, two (three) fewer, no wrong one. The noise is not what loses ACES.
     pub polish_min_gain: Option<f64>,
 }
 
