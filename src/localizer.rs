@@ -36,8 +36,8 @@ pub struct LayeringConfig {
     ///   move the median.
     /// - Refining 12 hypotheses at least 1 m or 10 degrees apart (skipping those near a better
     ///   one): on the ACES case's queries a pose near the truth was among them for 105 instead of
-    ///   101, but on the whole cases `auto` lost one right answer and `cif` traded 2 right and 1
-    ///   wrong answer each way.
+    ///   101, but on the whole cases `auto` lost one right answer, and `cif` lost 3 right answers
+    ///   and gained 1, with 1 wrong answer more and 2 fewer.
     /// - 8 instead of 12: the queries the fast path answered took 0.79x the time, but `auto` lost 2 right
     ///   answers and `cif` went from 73.9 / 4.5 % to 72.5 / 5.2 % on the report's queries.
     /// - Refining all 12 on voxel-filtered points (0.2 m) and again on all points only when a
