@@ -123,8 +123,8 @@ impl Default for LayeringConfig {
             // against 81.9 / 1.7 at 0.62x the median time; every 7th query (203) 86.7 / 2.5 against
             // 83.7 / 3.0 at 0.68x; every 5th (566) 84.5 / 1.9 for both at 0.67x (0.9 lay between).
             // The bnb runner-ups it no longer returns had made right answers ambiguous more often than
-            // they had stopped wrong ones. On the whole ACES case (2026-12-15): 0.95 gave 76.0 / 2.9 %
-            // and 0 (no seed) 74.0 / 1.9, against 76.9 / 1.9. Seeding with the search's own score of the lattice pose nearest
+            // they had stopped wrong ones. On the whole ACES case (2026-12-15): 0.95 gave
+            // 76.0 / 2.9 % and 0 (no seed) 74.0 / 1.9, against 76.9 / 1.9. Seeding with the search's own score of the lattice pose nearest
             // the fast path's best (not of its continuous pose): one right answer lost there.
             bnb_bound_factor: 1.0,
             // Every 5th localizable query of the five corrected logs and the two cases: 79.9 -> 81.3 %
