@@ -4,7 +4,7 @@
 //! candidates go through the same ICP and verification. One decision over all verified candidates.
 
 use crate::bnb::{BnbConfig, BnbMatcher};
-use crate::cif::{CifConfig, CifExtractor};
+use crate::cif::{CifConfig, CifExtractor, Descriptor};
 use crate::error::ConfigError;
 use crate::geometry::{heading, pose2, Pose2};
 use crate::icp::{Feature, IcpConfig, IcpMap};
@@ -17,6 +17,9 @@ use crate::verify::{Decision, PoseScore, Status, Verifier, VerifyConfig};
 use nalgebra::{Matrix3, Point2};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
+
+mod diagnose;
+pub use diagnose::{Diagnosis, LostAt, NEAR_TRUTH};
 
 /// When the fast path's answer is trusted without the fallback, and how much work each path does.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -326,6 +329,13 @@ pub struct Localization {
     pub stats: LocalizeStats,
 }
 
+/// What the paths take from one scan (see [`MapIndex::scan_inputs`]).
+struct ScanInputs {
+    points: Vec<Point2<f64>>,
+    descriptors: Vec<Descriptor>,
+    features: Vec<Feature>,
+}
+
 #[derive(Debug, Clone)]
 struct Candidate {
     map_from_laser: Pose2,
@@ -416,27 +426,14 @@ impl MapIndex {
             return self.answer(scan, &[], stats);
         }
         let t = Instant::now();
-        let polylines = self.resampler.resample(scan);
-        // ICP aligns the uniformly resampled points: even density, no clutter shorter than a polyline.
-        let mut points = self
-            .icp
-            .scan_points(polylines.iter().flat_map(|p| p.points_m.iter().copied()));
-        if points.len() < 10 {
-            points = scan.endpoints().into_iter().map(|(_, p)| p).collect();
-        }
+        let ScanInputs {
+            points,
+            descriptors,
+            features: scan_features,
+        } = self.scan_inputs(scan, method != Method::Bnb);
         let mut candidates = Vec::new();
-        let mut scan_features = Vec::new();
         if method != Method::Bnb {
-            let keypoints = self.detector.detect(&polylines);
-            let descriptors = self.extractor.describe(&polylines, &keypoints);
             stats.keypoints = descriptors.len();
-            scan_features = descriptors
-                .iter()
-                .map(|d| Feature {
-                    position: d.keypoint.position_m,
-                    descriptor: d.histograms.to_vec(),
-                })
-                .collect();
             stats.features_ms = elapsed_ms(t);
             let t = Instant::now();
             let hypotheses = self.features.hypotheses(&descriptors);
@@ -529,6 +526,40 @@ impl MapIndex {
                 method,
                 covariance: refined.covariance,
             });
+        }
+    }
+
+    /// What the paths take from a scan (canonical angles): ICP's points and, when `describe`, the
+    /// keypoint descriptors and ICP's keypoint features.
+    fn scan_inputs(&self, scan: &Scan, describe: bool) -> ScanInputs {
+        let polylines = self.resampler.resample(scan);
+        // ICP aligns the uniformly resampled points: even density, no clutter shorter than a polyline.
+        let mut points = self
+            .icp
+            .scan_points(polylines.iter().flat_map(|p| p.points_m.iter().copied()));
+        if points.len() < 10 {
+            points = scan.endpoints().into_iter().map(|(_, p)| p).collect();
+        }
+        if !describe {
+            return ScanInputs {
+                points,
+                descriptors: Vec::new(),
+                features: Vec::new(),
+            };
+        }
+        let keypoints = self.detector.detect(&polylines);
+        let descriptors = self.extractor.describe(&polylines, &keypoints);
+        let features = descriptors
+            .iter()
+            .map(|d| Feature {
+                position: d.keypoint.position_m,
+                descriptor: d.histograms.to_vec(),
+            })
+            .collect();
+        ScanInputs {
+            points,
+            descriptors,
+            features,
         }
     }
 

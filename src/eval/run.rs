@@ -2,10 +2,12 @@
 //! and the summaries of EVAL.md.
 
 use super::cases::EvalCase;
-use super::{classify, summarize, Outcome, Scored, Summary};
+use super::{
+    classify, summarize, Outcome, Scored, Summary, CORRECT_ROTATION_RAD, CORRECT_TRANSLATION_M,
+};
 use crate::error::ConfigError;
 use crate::geometry::Pose2;
-use crate::localizer::{IndexStats, Localization, LocalizerConfig, MapIndex, Method};
+use crate::localizer::{Diagnosis, IndexStats, Localization, LocalizerConfig, MapIndex, Method};
 use crate::verify::Status;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -116,6 +118,8 @@ pub struct QueryResult {
     pub outcome: Outcome,
     /// Translation [m] and rotation [rad] error of a localized answer.
     pub errors: Option<(f64, f64)>,
+    /// For an answer that is not correct: the stage that lost the right answer.
+    pub diagnosis: Option<Diagnosis>,
 }
 
 /// One method over a case's chosen queries.
@@ -186,7 +190,7 @@ pub fn evaluate_case(
                 answer
             })
             .collect();
-        let results: Vec<QueryResult> = chosen
+        let mut results: Vec<QueryResult> = chosen
             .iter()
             .zip(answers)
             .filter_map(|(&k, localization)| {
@@ -194,6 +198,16 @@ pub fn evaluate_case(
                 Some(score(k, reference, localization))
             })
             .collect();
+        // After the timed queries, so the diagnosis never competes with them for a core.
+        results.par_iter_mut().for_each(|r| {
+            r.diagnosis = index.diagnose(
+                &case.queries[r.query].scan,
+                &r.reference,
+                &r.localization,
+                method,
+                (CORRECT_TRANSLATION_M, CORRECT_ROTATION_RAD),
+            );
+        });
         runs.push(method_run(method, results));
     }
     Ok(BuildingEval {
@@ -217,6 +231,7 @@ pub fn score(query: usize, reference: Pose2, localization: Localization) -> Quer
         localization,
         outcome,
         errors,
+        diagnosis: None,
     }
 }
 

@@ -162,4 +162,19 @@ fn report_for_a_small_case_has_its_files_and_one_mark_per_query() {
     assert_eq!(marks("query wrong"), count(Outcome::Wrong));
     assert_eq!(marks("answer wrong"), count(Outcome::Wrong));
     assert!(map.len() < 1_000_000, "{} bytes", map.len());
+    // A verdict for exactly the queries not answered correctly, in the report and in results.jsonl.
+    for r in &run.results {
+        assert_eq!(
+            r.diagnosis.is_some(),
+            r.outcome != Outcome::Correct,
+            "{r:?}"
+        );
+    }
+    let not_correct = run.results.len() - count(Outcome::Correct);
+    assert!(
+        report.contains("## Where the right answers were lost"),
+        "{report}"
+    );
+    let lines = std::fs::read_to_string(out.path().join("results.jsonl")).unwrap();
+    assert_eq!(lines.matches("\"lost_at\"").count(), not_correct, "{lines}");
 }

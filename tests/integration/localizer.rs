@@ -2,10 +2,12 @@
 //! of the Intel case must stay right.
 
 use crate::common::shared_data;
-use cifloc::eval::{classify, read_reference_csv, Outcome};
+use cifloc::eval::{
+    classify, read_reference_csv, Outcome, CORRECT_ROTATION_RAD, CORRECT_TRANSLATION_M,
+};
 use cifloc::geometry::pose2;
 use cifloc::io::{carmen, map_server};
-use cifloc::localizer::{LocalizerConfig, MapIndex, Method};
+use cifloc::localizer::{LocalizerConfig, LostAt, MapIndex, Method};
 use cifloc::map::{Cell, OccupancyGrid, FREE, OCCUPIED, UNKNOWN};
 use cifloc::verify::Status;
 use cifloc::Scan;
@@ -120,6 +122,42 @@ fn intel_case_queries_stay_right() {
     assert_eq!(references.len(), 30);
     assert!(correct >= 26, "{correct} of 30 correct");
     assert!(wrong <= 1, "{wrong} wrong");
+}
+
+/// The diagnosis names the stage that lost a real query's right answer. ACES case, measured
+/// 2026-12-15 (`auto`): query 78's truth refined by ICP scores 0.51 while a wrong pose 26 m away
+/// scores 0.72 (verification); query 204's truth would win (0.55 against 0.41) but its hypothesis
+/// ranks 16th, below the 12 refined (ranked out); query 82's best is right but a 180-degree twin
+/// comes within 0.02 (decision); query 0 is answered right (no diagnosis).
+#[test]
+fn the_diagnosis_names_the_stage_that_lost_the_answer() {
+    let dir = shared_data().join("cases/aces");
+    let grid = map_server::read_map(&dir.join("map.yaml")).unwrap().grid;
+    let scans: Vec<Scan> = carmen::open_laser_scans(&dir.join("queries.clf"))
+        .unwrap()
+        .map(|r| r.unwrap().scan)
+        .collect();
+    let references = read_reference_csv(&dir.join("gt.csv")).unwrap();
+    let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+    let tolerance = (CORRECT_TRANSLATION_M, CORRECT_ROTATION_RAD);
+    let diagnose = |query: usize| {
+        let r = references.iter().find(|r| r.index == query).unwrap();
+        let answer = index.localize(&scans[query], Method::Auto);
+        index.diagnose(
+            &scans[query],
+            &r.map_from_laser,
+            &answer,
+            Method::Auto,
+            tolerance,
+        )
+    };
+    let d78 = diagnose(78).expect("query 78 is not answered right");
+    assert_eq!(d78.lost_at, LostAt::Verification, "{d78:?}");
+    let d204 = diagnose(204).expect("query 204 is not answered right");
+    assert_eq!(d204.lost_at, LostAt::RankedOut, "{d204:?}");
+    assert!(d204.truth_rank.is_some_and(|r| r >= 12), "{d204:?}");
+    assert_eq!(diagnose(82).map(|d| d.lost_at), Some(LostAt::Decision));
+    assert_eq!(diagnose(0), None);
 }
 
 /// The same scans from a ROS 2 bag and from a CARMEN log get the same answers: the CARMEN reader
