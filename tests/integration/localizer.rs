@@ -86,16 +86,22 @@ fn a_featureless_corridor_is_ambiguous_not_localized() {
     assert!(answer.map_from_laser.is_none());
 }
 
+/// A case of `../shared/data/cases`: its folder, its map and its query scans (by query index).
+fn case_map_and_scans(name: &str) -> (std::path::PathBuf, OccupancyGrid, Vec<Scan>) {
+    let dir = shared_data().join("cases").join(name);
+    let grid = map_server::read_map(&dir.join("map.yaml")).unwrap().grid;
+    let scans = carmen::open_laser_scans(&dir.join("queries.clf"))
+        .unwrap()
+        .map(|r| r.unwrap().scan)
+        .collect();
+    (dir, grid, scans)
+}
+
 /// Every 10th localizable query of the Intel case (a foreign map in a moved frame). Measured
 /// 2026-12-12 with the defaults: 29 of 30 correct, none wrong. The floors sit below that.
 #[test]
 fn intel_case_queries_stay_right() {
-    let dir = shared_data().join("cases/intel");
-    let grid = map_server::read_map(&dir.join("map.yaml")).unwrap().grid;
-    let scans: Vec<Scan> = carmen::open_laser_scans(&dir.join("queries.clf"))
-        .unwrap()
-        .map(|r| r.unwrap().scan)
-        .collect();
+    let (dir, grid, scans) = case_map_and_scans("intel");
     let references: Vec<_> = read_reference_csv(&dir.join("gt.csv"))
         .unwrap()
         .into_iter()
@@ -131,12 +137,7 @@ fn intel_case_queries_stay_right() {
 /// comes within 0.02 (decision); query 0 is answered right (no diagnosis).
 #[test]
 fn the_diagnosis_names_the_stage_that_lost_the_answer() {
-    let dir = shared_data().join("cases/aces");
-    let grid = map_server::read_map(&dir.join("map.yaml")).unwrap().grid;
-    let scans: Vec<Scan> = carmen::open_laser_scans(&dir.join("queries.clf"))
-        .unwrap()
-        .map(|r| r.unwrap().scan)
-        .collect();
+    let (dir, grid, scans) = case_map_and_scans("aces");
     let references = read_reference_csv(&dir.join("gt.csv")).unwrap();
     let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
     let tolerance = (CORRECT_TRANSLATION_M, CORRECT_ROTATION_RAD);
