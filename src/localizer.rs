@@ -29,8 +29,8 @@ pub struct LayeringConfig {
     ///
     /// Measured and not adopted (2026-12-15):
     /// - Refining 12 more in `auto` before the fallback (on some ACES queries a pose near the
-    ///   truth ranks below the 12th: query 204's 16th): the whole ACES case stayed at 76.9 % right, Intel gained a wrong answer (0.7 to
-    ///   1.0 %), and the fallback's queries took longer.
+    ///   truth ranks below the 12th: query 204's 16th): the whole ACES case stayed at 76.9 %
+    ///   right, Intel gained a wrong answer (0.7 to 1.0 %), and the fallback's queries took longer.
     /// - A cascade: triangle hypotheses alone (no pairs), the best 4 refined, the same accept
     ///   tiers, before the full fast path. `auto`'s median fell to 0.4x and `cif`'s to 0.56x on the
     ///   report's queries (two workers), but `auto` went from 1.2 to 2.1 % wrong: with 4 candidates a
@@ -41,8 +41,8 @@ pub struct LayeringConfig {
     ///   one): on the ACES case's queries a pose near the truth was among them for 105 instead of
     ///   101, but on the whole cases `auto` lost one right answer, and `cif` lost 3 right answers
     ///   and gained 1, with 1 wrong answer more and 2 fewer.
-    /// - 8 instead of 12: the queries the fast path answered took 0.79x the time, but `auto` lost 2 right
-    ///   answers and `cif` went from 73.9 / 4.5 % to 72.5 / 5.2 % on the report's queries.
+    /// - 8 instead of 12: the queries the fast path answered took 0.79x the time, but `auto` lost
+    ///   2 right answers and `cif` went from 73.9 / 4.5 % to 72.5 / 5.2 % on the report's queries.
     /// - Refining all 12 on voxel-filtered points (0.2 m) and again on all points only when a
     ///   candidate becomes the best or the runner-up: refinement proper took 0.6x the time, but
     ///   the re-refinements gave it back (the fast path's total was unchanged back to back), and
@@ -127,8 +127,9 @@ impl Default for LayeringConfig {
             // 83.7 / 3.0 at 0.68x; every 5th (566) 84.5 / 1.9 for both at 0.67x (0.9 lay between).
             // The bnb runner-ups it no longer returns had made right answers ambiguous more often than
             // they had stopped wrong ones. On the whole ACES case (2026-12-15): 0.95 gave
-            // 76.0 / 2.9 % and 0 (no seed) 74.0 / 1.9, against 76.9 / 1.9. Seeding with the search's own score of the lattice pose nearest
-            // the fast path's best (not of its continuous pose): one right answer lost there.
+            // 76.0 / 2.9 % and 0 (no seed) 74.0 / 1.9, against 76.9 / 1.9. Seeding with the
+            // search's own score of the lattice pose nearest the fast path's best (not of its
+            // continuous pose): one right answer lost there.
             bnb_bound_factor: 1.0,
             // Every 5th localizable query of the five corrected logs and the two cases: 79.9 -> 81.3 %
             // correct, 1.2 -> 1.6 % wrong; confirmed on every 7th without those (78.3 -> 80.4 %, 1.5 -> 1.8 %).

@@ -4,11 +4,10 @@
 use super::figures;
 use super::output_line;
 use super::run::{totals, BuildingEval, MethodRun, Selection};
-use super::{Outcome, Summary};
+use super::{Outcome, Summary, CORRECT_ROTATION_RAD, CORRECT_TRANSLATION_M};
 use crate::error::WriteError;
 use crate::geometry::heading;
-use crate::localizer::{LostAt, Method};
-use std::collections::BTreeMap;
+use crate::localizer::{LostAt, Method, NEAR_TRUTH};
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -88,55 +87,47 @@ pub fn results_table(buildings: &[BuildingEval]) -> String {
 /// Where the right answers were lost (Markdown): per building and method, the queries not answered
 /// correctly, by the stage that lost them (see `localizer::diagnose`), then the totals per method.
 pub fn losses_table(buildings: &[BuildingEval]) -> String {
+    // Per run: not correct, wrong, then one count per stage in `LostAt::ALL` order.
+    const COLUMNS: usize = 2 + LostAt::ALL.len();
+    let counts = |run: &MethodRun| {
+        let mut row = [0usize; COLUMNS];
+        for r in &run.results {
+            if let Some(d) = &r.diagnosis {
+                row[0] += 1;
+                row[1] += usize::from(r.outcome == Outcome::Wrong);
+                row[2 + LostAt::ALL
+                    .iter()
+                    .position(|&s| s == d.lost_at)
+                    .unwrap_or(0)] += 1;
+            }
+        }
+        row
+    };
+    let cells = |row: &[usize; COLUMNS]| row.iter().map(|n| format!(" {n} |")).collect::<String>();
     let mut t = String::from("| building | method | not correct | wrong |");
     for stage in LostAt::ALL {
         let _ = write!(t, " {} |", stage.as_str().replace('_', " "));
     }
-    t.push_str("\n|---|---|---|---|");
-    t.push_str(&"---|".repeat(LostAt::ALL.len()));
-    t.push('\n');
-    let mut totals: Vec<(Method, [usize; 2], BTreeMap<LostAt, usize>)> = Vec::new();
+    let _ = writeln!(t, "\n|---|---|{}", "---|".repeat(COLUMNS));
+    let mut totals: Vec<(Method, [usize; COLUMNS])> = Vec::new();
     for b in buildings {
         for run in &b.runs {
-            let mut counts = BTreeMap::new();
-            let (mut lost, mut wrong) = (0, 0);
-            for r in &run.results {
-                let Some(d) = &r.diagnosis else { continue };
-                lost += 1;
-                wrong += usize::from(r.outcome == Outcome::Wrong);
-                *counts.entry(d.lost_at).or_insert(0) += 1;
-            }
-            let _ = write!(
+            let row = counts(run);
+            let _ = writeln!(
                 t,
-                "| {} | {} | {lost} | {wrong} |",
+                "| {} | {} |{}",
                 b.case.name,
-                run.method.as_str()
+                run.method.as_str(),
+                cells(&row)
             );
-            for stage in LostAt::ALL {
-                let _ = write!(t, " {} |", counts.get(&stage).copied().unwrap_or(0));
-            }
-            t.push('\n');
-            let slot = match totals.iter().position(|(m, ..)| *m == run.method) {
-                Some(i) => i,
-                None => {
-                    totals.push((run.method, [0, 0], BTreeMap::new()));
-                    totals.len() - 1
-                }
-            };
-            let total = &mut totals[slot];
-            total.1[0] += lost;
-            total.1[1] += wrong;
-            for (stage, n) in counts {
-                *total.2.entry(stage).or_insert(0) += n;
+            match totals.iter_mut().find(|(m, _)| *m == run.method) {
+                Some((_, total)) => total.iter_mut().zip(row).for_each(|(a, n)| *a += n),
+                None => totals.push((run.method, row)),
             }
         }
     }
-    for (method, [lost, wrong], counts) in totals {
-        let _ = write!(t, "| **total** | {} | {lost} | {wrong} |", method.as_str());
-        for stage in LostAt::ALL {
-            let _ = write!(t, " {} |", counts.get(&stage).copied().unwrap_or(0));
-        }
-        t.push('\n');
+    for (method, total) in &totals {
+        let _ = writeln!(t, "| **total** | {} |{}", method.as_str(), cells(total));
     }
     t
 }
@@ -372,7 +363,14 @@ pub fn report_markdown(
     md.push_str("\n`fast path %`: share of queries where the CIF fast path answered without the branch-and-bound fallback running (in `auto`; 100 for `cif`, 0 for `bnb`). Errors are of the correct answers; times are per query.\n");
     md.push_str("\n## Where the right answers were lost\n\n");
     md.push_str(&losses_table(buildings));
-    md.push_str("\nFor every query not answered correctly, the stage that would have had to do better, checked from the last to the first with the true pose in hand: **decision**, the best candidate was right but not accepted (score bar or margin); **icp**, ICP started at the truth converges more than 0.30 m / 3 degrees away; **verification**, a wrong pose scores at least as high as the truth refined by ICP, so finding the truth would not have changed the answer; otherwise the truth would have won and the search lost it: **not proposed**, no fast-path hypothesis within 1 m / 10 degrees of it (for `bnb`, every search loss), **ranked out**, one exists but below the hypotheses refined, **refined away**, one was refined but did not end at a pose that beats the answer. `results.jsonl` holds each query's verdict (`lost_at`), the truth's hypothesis rank and its refined score.\n");
+    let _ = writeln!(
+        md,
+        "\nFor every query not answered correctly, the stage that would have had to do better, checked from the last to the first with the true pose in hand: **decision**, the best candidate was right but not accepted (score bar or margin); **icp**, ICP started at the truth converges more than {:.2} m / {} degrees away; **verification**, a wrong pose scores at least as high as the truth refined by ICP, so finding the truth would not have changed the answer; otherwise the truth would have won and the search lost it: **not proposed**, no fast-path hypothesis within {} m / {} degrees of it (for `bnb`, every search loss), **ranked out**, one exists but below the hypotheses refined, **refined away**, one was refined but did not end at a pose that beats the answer. `results.jsonl` holds each query's verdict (`lost_at`), the truth's hypothesis rank and its refined score.",
+        CORRECT_TRANSLATION_M,
+        CORRECT_ROTATION_RAD.to_degrees().round(),
+        NEAR_TRUTH.0,
+        NEAR_TRUTH.1.to_degrees().round()
+    );
     md.push_str("\n## Queries per building\n\n| building | queries | considered | no reference | not localizable | left out by the cap | run |\n|---|---|---|---|---|---|---|\n");
     for b in buildings {
         let c = &b.counts;

@@ -15,17 +15,16 @@ use super::{MapIndex, Method};
 use crate::geometry::{pose_error, Pose2};
 use crate::localizer::Localization;
 use crate::scan::Scan;
-use serde::Serialize;
 
 /// A hypothesis this close to the truth (translation [m], rotation [rad]) counts as proposing it:
 /// ICP's basin of convergence, well beyond the 0.3 m / 3 degree tolerance of a right answer.
 pub const NEAR_TRUTH: (f64, f64) = (1.0, 10.0 * std::f64::consts::PI / 180.0);
 
 /// The stage that lost a query's right answer (see the module documentation).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LostAt {
-    /// No fast-path hypothesis near the truth (keypoints or matching), and no fallback candidate.
+    /// No fast-path hypothesis near the truth (keypoints or matching), and no fallback candidate
+    /// near it either (in `auto` also when the fast path answered alone, so the fallback never ran).
     NotProposed,
     /// A hypothesis near the truth exists, but ranked below the ones refined.
     RankedOut,
@@ -64,7 +63,7 @@ impl LostAt {
 }
 
 /// Why one query's answer is not right, with the figures the verdict rests on.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Diagnosis {
     /// The stage that lost the right answer.
     pub lost_at: LostAt,
