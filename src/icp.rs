@@ -463,10 +463,18 @@ struct NearestLookup {
     cell_m: f64,
     width: usize,
     height: usize,
-    /// Point index per cell, row-major; `u32::MAX` where the nearest point is farther than the
-    /// padding (no correspondence can come from there).
-    nearest: Vec<u32>,
+    /// Per cell, row-major, the distinct points nearest to the 3 x 3 cells around it (the points a
+    /// query in the cell compares): one point index when they agree (most cells), `LIST | offset`
+    /// into `lists` when they do not, `u32::MAX` when none is within the padding (no correspondence
+    /// can come from there) and on the outer ring, which no query reads. One read per query instead
+    /// of nine over three rows: on the cases' queries the same answers, refinement 0.72-0.9x.
+    neighbourhood: Vec<u32>,
+    /// `count, index, index, ...` for each cell whose neighbourhood holds several points.
+    lists: Vec<u32>,
 }
+
+/// Flag of a [`NearestLookup::neighbourhood`] entry that points into `lists`.
+const LIST: u32 = 1 << 31;
 
 impl NearestLookup {
     fn build(
@@ -475,7 +483,8 @@ impl NearestLookup {
         max_distance_m: f64,
         max_cells: usize,
     ) -> Option<Self> {
-        if points.is_empty() || points.len() >= u32::MAX as usize {
+        // Point indices stay clear of the `LIST` flag (and so of `u32::MAX`).
+        if points.is_empty() || points.len() >= LIST as usize {
             return None;
         }
         let pad = max_distance_m + 2.0 * cell_m;
@@ -547,12 +556,43 @@ impl NearestLookup {
                 }
             }
         }
+        // `get` takes the minimum of (squared distance, index) over a cell's distinct neighbourhood
+        // points, which does not depend on their order.
+        let mut neighbourhood = vec![u32::MAX; width * height];
+        let mut lists = Vec::new();
+        let mut distinct: Vec<u32> = Vec::with_capacity(9);
+        for row in 1..height.saturating_sub(1) {
+            for col in 1..width.saturating_sub(1) {
+                distinct.clear();
+                for r in row - 1..=row + 1 {
+                    distinct.extend(
+                        nearest[r * width + col - 1..=r * width + col + 1]
+                            .iter()
+                            .filter(|&&i| i != u32::MAX),
+                    );
+                }
+                distinct.sort_unstable();
+                distinct.dedup();
+                neighbourhood[row * width + col] = match distinct.as_slice() {
+                    [] => u32::MAX,
+                    [only] => *only,
+                    many => {
+                        let offset = u32::try_from(lists.len()).ok().filter(|&o| o < LIST)?;
+                        lists.push(many.len() as u32);
+                        lists.extend_from_slice(many);
+                        LIST | offset
+                    }
+                };
+            }
+        }
+        lists.shrink_to_fit();
         Some(Self {
             min_corner,
             cell_m,
             width,
             height,
-            nearest,
+            neighbourhood,
+            lists,
         })
     }
 
@@ -571,23 +611,23 @@ impl NearestLookup {
         {
             return None;
         }
-        let (col, row) = (col as usize, row as usize);
+        let entry = self.neighbourhood[row as usize * self.width + col as usize];
+        if entry == u32::MAX {
+            return None;
+        }
+        if entry & LIST == 0 {
+            return Some(entry as usize);
+        }
+        let offset = (entry & !LIST) as usize;
+        let count = self.lists[offset] as usize;
         let (mut best_d2, mut best) = (f64::INFINITY, u32::MAX);
-        // Neighbouring cells mostly share their point: one already measured cannot win again.
-        let mut previous = u32::MAX;
-        for r in row - 1..=row + 1 {
-            for &index in &self.nearest[r * self.width + col - 1..=r * self.width + col + 1] {
-                if index == previous || index == u32::MAX {
-                    continue;
-                }
-                previous = index;
-                let d2 = (points[index as usize] - q).norm_squared();
-                if d2 < best_d2 || (d2 == best_d2 && index < best) {
-                    (best_d2, best) = (d2, index);
-                }
+        for &index in &self.lists[offset + 1..=offset + count] {
+            let d2 = (points[index as usize] - q).norm_squared();
+            if d2 < best_d2 || (d2 == best_d2 && index < best) {
+                (best_d2, best) = (d2, index);
             }
         }
-        (best != u32::MAX).then_some(best as usize)
+        Some(best as usize)
     }
 }
 
