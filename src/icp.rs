@@ -20,7 +20,9 @@ use serde::{Deserialize, Serialize};
 #[serde(default, deny_unknown_fields)]
 pub struct IcpConfig {
     /// Most Gauss-Newton iterations. Default 30 (15 took 0.7-0.75x the refinement time, but the fast
-    /// path alone gave one more wrong answer on every 3rd localizable query of the ACES case).
+    /// path alone gave one more wrong answer on every 3rd localizable query of the ACES case). On
+    /// the two cases' fast-path queries (2026-12-17) a refinement ran a median of 20 (Intel) and 21
+    /// (ACES) iterations, and 25 % / 29 % of them stopped at this cap.
     pub max_iterations: usize,
     /// Correspondences farther than this are dropped in the first iteration [m].
     pub initial_max_distance_m: f64,
@@ -40,7 +42,9 @@ pub struct IcpConfig {
     pub feature_gain: f64,
     /// 1/C is capped here so identical descriptors (C = 0) do not take over.
     pub max_inverse_descriptor_distance: f64,
-    /// Stop when an update moves less than this [m] ...
+    /// Stop when an update moves less than this [m] ... Default 1e-4 (with `converged_rotation_rad`).
+    /// 1e-3 m and 1e-3 rad (2026-12-17, the report's 422 queries, two workers): refinement 0.7-0.9x,
+    /// but `auto` 85.3 % right / 1.2 % wrong against 85.5 / 1.2, `cif` 73.0 / 5.0 against 73.9 / 4.5.
     pub converged_translation_m: f64,
     /// ... and turns less than this [rad].
     pub converged_rotation_rad: f64,
@@ -468,6 +472,9 @@ struct NearestLookup {
     /// into `lists` when they do not, `u32::MAX` when none is within the padding (no correspondence
     /// can come from there) and on the outer ring, which no query reads. One read per query instead
     /// of nine over three rows: on the cases' queries the same answers, refinement 0.72-0.9x.
+    /// (Two more exact rewrites of the linearization measured no gain, 0.97-1.03x, and were left
+    /// out: accumulating only the Hessian's upper triangle, and storing each point beside its
+    /// normal.)
     neighbourhood: Vec<u32>,
     /// `count, index, index, ...` for each cell whose neighbourhood holds several points.
     lists: Vec<u32>,
