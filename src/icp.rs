@@ -459,9 +459,10 @@ impl IcpMap {
 }
 
 /// For each cell of a grid over the map points' bounding box (padded by the largest correspondence
-/// distance), the index of the point nearest to the cell's centre: one exact two-pass distance
-/// transform with the nearest source carried along (Felzenszwalb & Huttenlocher), so a query costs one
-/// array read instead of a k-d tree descent (which was most of ICP's time).
+/// distance), the points nearest to the centres of the 3 x 3 cells around it: one exact two-pass
+/// distance transform with the nearest source carried along (Felzenszwalb & Huttenlocher), then each
+/// cell's distinct neighbourhood points, so a query costs one array read (and, near a Voronoi
+/// border, a short list) instead of a k-d tree descent (which was most of ICP's time).
 struct NearestLookup {
     min_corner: Point2<f64>,
     cell_m: f64,
