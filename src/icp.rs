@@ -473,7 +473,7 @@ struct NearestLookup {
     /// into `lists` when they do not, `u32::MAX` when none is within the padding (no correspondence
     /// can come from there) and on the outer ring, which no query reads. One read per query instead
     /// of nine over three rows: on the cases' queries the same answers, refinement 0.72-0.9x.
-    /// (Two more exact rewrites of the linearization measured no gain, 0.97-1.03x, and were left
+    /// (Two more exact rewrites of the linearization measured no gain, 0.99-1.04x, and were left
     /// out: accumulating only the Hessian's upper triangle, and storing each point beside its
     /// normal.)
     neighbourhood: Vec<u32>,
