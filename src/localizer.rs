@@ -133,6 +133,10 @@ impl Default for LayeringConfig {
             bnb_bound_factor: 1.0,
             // Every 5th localizable query of the five corrected logs and the two cases: 79.9 -> 81.3 %
             // correct, 1.2 -> 1.6 % wrong; confirmed on every 7th without those (78.3 -> 80.4 %, 1.5 -> 1.8 %).
+            // Re-measured 2026-12-17 (`auto`, against 0.08, which turns the rule off), after the
+            // tiers, the seeded bound and the polish: +4 right / +1 wrong on every 5th (567), +1 / +1
+            // on every 7th (203), +1 / +2 on the report's 422, 0 / +1 on the whole cases. 0.05: the
+            // report -1 wrong, every 7th -1 right. Kept: without it every 5th falls to 84.1 % right.
             agreed_min_margin: 0.02,
             polish_min_gain: Some(0.05),
         }
