@@ -969,8 +969,8 @@ impl BnbMatcher {
     }
 
     /// Sum of the level-`level` grid over the shifted points: Hess et al. eq. (12) for a leaf
-    /// (level 0) and the bound of eq. (13)-(15) for an inner node. Three quarters of a search's
-    /// time (ACES case). Stopping a sum once the points left cannot lift it to the floor (checked
+    /// (level 0) and the bound of eq. (13)-(15) for an inner node. 75 % of the samples of a profiled
+    /// `--method bnb` run over the ACES case's queries, indexing included. Stopping a sum once the points left cannot lift it to the floor (checked
     /// every 16 points; the same candidates) fired for 33-75 % of the nodes per level but skipped
     /// only 7-18 points of each, and the search took the same time (1.02x, 2026-12-17).
     #[inline]

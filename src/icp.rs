@@ -43,8 +43,9 @@ pub struct IcpConfig {
     /// 1/C is capped here so identical descriptors (C = 0) do not take over.
     pub max_inverse_descriptor_distance: f64,
     /// Stop when an update moves less than this [m] ... Default 1e-4 (with `converged_rotation_rad`).
-    /// 1e-3 m and 1e-3 rad (2026-12-17, the report's 422 queries, two workers): refinement 0.7-0.9x,
-    /// but `auto` 85.3 % right / 1.2 % wrong against 85.5 / 1.2, `cif` 73.0 / 5.0 against 73.9 / 4.5.
+    /// 1e-3 m and 1e-3 rad (2026-12-17): refinement 0.87-0.91x on the two cases' queries, but on the
+    /// report's 422 (two workers) `auto` 85.3 % right / 1.2 % wrong against 85.5 / 1.2, `cif` 73.0 /
+    /// 5.0 against 73.9 / 4.5.
     pub converged_translation_m: f64,
     /// ... and turns less than this [rad].
     pub converged_rotation_rad: f64,
@@ -472,10 +473,10 @@ struct NearestLookup {
     /// query in the cell compares): one point index when they agree (most cells), `LIST | offset`
     /// into `lists` when they do not, `u32::MAX` when none is within the padding (no correspondence
     /// can come from there) and on the outer ring, which no query reads. One read per query instead
-    /// of nine over three rows: on the cases' queries the same answers, refinement 0.72-0.9x.
-    /// (Two more exact rewrites of the linearization measured no gain, 0.99-1.04x, and were left
-    /// out: accumulating only the Hessian's upper triangle, and storing each point beside its
-    /// normal.)
+    /// of nine over three rows: on the cases' queries the same answers, refinement 0.71-0.90x.
+    /// (Two more exact rewrites of the linearization showed no gain and were left out: accumulating
+    /// only the Hessian's upper triangle, refinement 0.99-1.04x; storing each point beside its
+    /// normal, 1.13x over five alternating runs in which the unchanged hypotheses also took 1.12x.)
     neighbourhood: Vec<u32>,
     /// `count, index, index, ...` for each cell whose neighbourhood holds several points.
     lists: Vec<u32>,
@@ -946,6 +947,8 @@ mod tests {
             })
             .collect();
         let lookup = NearestLookup::build(&points, cell, 1.0, usize::MAX).unwrap();
+        // Cells near Voronoi borders keep several points: the queries below exercise both kinds.
+        assert!(!lookup.lists.is_empty());
         let half_diagonal = cell * std::f64::consts::FRAC_1_SQRT_2;
         let mut inexact = 0;
         for _ in 0..5000 {

@@ -932,11 +932,11 @@ impl MapFeatures {
 
 /// Start of each `(c0, c1, bin)` run in the sorted triangle list (first two side cells in
 /// `first..first + n`, direction bin of the first vertex): a lookup visits only the runs its side and
-/// direction tolerances reach, then binary-searches the third side within each. Only 0.4-0.5 % of
-/// the triangles a lookup inspects pass the tolerances (ACES case, 2026-12-17: 35 thousand inspected
-/// for 134 matches per query), mostly failing the second and third vertices' directions; runs keyed
-/// on the second vertex's bin too gave the same answers at the same hypothesis time (1.00-1.02x),
-/// so the inspection is not what costs.
+/// direction tolerances reach, then binary-searches the third side within each. About 0.4 % of the
+/// triangles a lookup inspects pass the tolerances (2026-12-17, per query: 20 thousand inspected for
+/// 80 matches on the Intel case, 35 thousand for 134 on ACES). Runs keyed on the second vertex's bin
+/// too (three times the runs to binary-search, fewer triangles inspected) gave the same answers at
+/// the same hypothesis time, 1.00-1.02x.
 #[derive(Debug, Clone)]
 struct TriangleRuns {
     first: i32,
