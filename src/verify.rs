@@ -269,6 +269,23 @@ impl Verifier {
     }
 
     /// Decides from scored poses: the best, its best distinct runner-up, and the status.
+    ///
+    /// A miss counts the same wherever its endpoint lands. Measured and not adopted (2026-12-18,
+    /// `auto`, two workers): a miss in an unknown cell (the map never saw there) counting only a
+    /// weight w in the hit fraction's denominator. On 8 of the whole ACES case's 10 lost
+    /// 180-degree twins the true pose puts more of its endpoints in unknown cells than the wrong twin
+    /// (medians 19 % and 10 %).
+    /// - Scoring every pose so: w 0.5 took the ACES case from 76.9 / 1.9 % to 79.8 / 2.9 % and the
+    ///   Intel case from 95.9 / 0.7 to 95.2 / 0.7; w 0.25 to 82.7 / 2.9 and 94.5 / 1.0. On the
+    ///   report's 422 queries 85.5 / 1.2 became 86.0 / 1.4 (w 0.5) and 86.3 / 1.7 (w 0.25).
+    /// - Only to break near-ties (a second decision on these scores when this one is `ambiguous`):
+    ///   w 0.25 took the ACES case to 78.8 / 1.9 (queries 191 and 205 right), Intel unchanged, the
+    ///   report's queries to 86.0 / 1.2, but every 5th query (567) from 84.8 / 1.8 to 86.1 / 2.3 and
+    ///   every 7th (203) from 87.2 / 1.5 to 88.2 / 2.5. w 0 and 0.5 did the same or worse on every 7th
+    ///   (88.7 / 3.0 and 87.7 / 2.5). The new wrong answers are repeated rooms 5-31 m away on
+    ///   freiburg-079 and Intel, whose misses also fall in unknown cells, so the discount chose the
+    ///   pose with fewer hits (freiburg-079 query 1095: 291 hits and 67 misses in unknown cells
+    ///   against 335 hits and 14 at the right pose).
     pub fn decide(&self, scored: &[(Pose2, PoseScore)]) -> Decision {
         let mut order: Vec<usize> = (0..scored.len()).collect();
         order.sort_by(|&i, &j| scored[j].1.score.total_cmp(&scored[i].1.score));
