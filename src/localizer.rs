@@ -60,9 +60,9 @@ pub struct LayeringConfig {
     /// (0 disables the seed). At 1 the fallback looks only for poses at least as good, in its own
     /// score, as the fast path's best; the runner-ups it then no longer finds are the fast path's.
     pub bnb_bound_factor: f64,
-    /// A near-tie (margin below `verify.min_margin`) is still `localized` when its margin reaches this
-    /// and both paths reached the best pose but not the runner-up.
-    pub agreed_min_margin: f64,
+    /// When set, a near-tie (margin below `verify.min_margin`) is still `localized` when its margin
+    /// reaches this and both paths reached the best pose but not the runner-up. Default `None` (off).
+    pub agreed_min_margin: Option<f64>,
     /// When set, a `localized` answer's pose is polished: a hill climb of the verifier's hit
     /// fraction in steps of 0.05 m and 0.5 degrees (then halved once) from the refined pose, taken
     /// when the verifier's score rises by at least this (the decision is not retaken). ICP's optimum
@@ -131,13 +131,16 @@ impl Default for LayeringConfig {
             // search's own score of the lattice pose nearest the fast path's best (not of its
             // continuous pose): one right answer lost there.
             bnb_bound_factor: 1.0,
-            // Every 5th localizable query of the five corrected logs and the two cases: 79.9 -> 81.3 %
-            // correct, 1.2 -> 1.6 % wrong; confirmed on every 7th without those (78.3 -> 80.4 %, 1.5 -> 1.8 %).
-            // Re-measured 2026-12-17 (`auto`, against 0.08, which turns the rule off), after the
-            // tiers, the seeded bound and the polish: +4 right / +1 wrong on every 5th (567), +1 / +1
-            // on every 7th (203), +1 / +2 on the report's 422, 0 / +1 on the whole cases. 0.05: the
-            // report -1 wrong, every 7th -1 right. Kept: without it every 5th falls to 84.1 % right.
-            agreed_min_margin: 0.02,
+            // At 0.02, when it came in: every 5th localizable query of the five corrected logs and the
+            // two cases 79.9 -> 81.3 % correct, 1.2 -> 1.6 % wrong; every 7th without those 78.3 ->
+            // 80.4 %, 1.5 -> 1.8 %. Re-measured 2026-12-17 (`auto`), after the tiers, the seeded bound
+            // and the polish: +4 right / +1 wrong on every 5th (567), +1 / +1 on every 7th (203),
+            // +1 / +2 on the report's 422, 0 / +1 on the whole cases. Turned off 2026-12-18 with the
+            // verifier's unknown-cell hits (`verify.unknown_hit_distance_m` 0.2), which resolve many
+            // of the near-ties it was for: with them the rule gave +4 / 0 on every 5th, +1 / +1 on
+            // every 7th, +3 / +4 on the report's queries and +2 / +2 on the whole cases (two ACES
+            // 180-degree twins let through).
+            agreed_min_margin: None,
             polish_min_gain: Some(0.05),
         }
     }
@@ -344,8 +347,8 @@ struct ScanInputs {
 #[derive(Debug, Clone)]
 struct Candidate {
     map_from_laser: Pose2,
-    /// The verifier's score once `settled`; before, only `score.score` is set, to an upper bound
-    /// of it ([`Verifier::score_bound`]).
+    /// The verifier's score once `settled`; before, only `score.score` and `score.strict_score`
+    /// are set, to upper bounds of them ([`Verifier::score_bounds`]).
     score: PoseScore,
     settled: bool,
     method: PathName,
@@ -474,7 +477,7 @@ impl MapIndex {
         // with the fast path's best; the fast path's own candidates stay in the decision.
         let bound = candidates
             .iter()
-            .map(|c| c.score.score)
+            .map(|c| c.score.strict_score)
             .zip(&candidates)
             .max_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, best)| {
@@ -518,7 +521,7 @@ impl MapIndex {
             let Some(refined) = self.icp.refine(points, scan_features, &pose) else {
                 continue;
             };
-            let bound = self.verifier.score_bound(scan, &refined.map_from_laser);
+            let (bound, strict_bound) = self.verifier.score_bounds(scan, &refined.map_from_laser);
             out.push(Candidate {
                 map_from_laser: refined.map_from_laser,
                 score: PoseScore {
@@ -526,6 +529,8 @@ impl MapIndex {
                     through_wall_fraction: 0.0,
                     laser_in_free_space: false,
                     score: bound,
+                    strict_hit_fraction: 0.0,
+                    strict_score: strict_bound,
                 },
                 settled: false,
                 method,
@@ -572,7 +577,9 @@ impl MapIndex {
     /// gain `min_gain` in the verifier's score. Its covariance stays ICP's at the refined pose, a few
     /// centimetres or tenths of a degree away.
     fn polish(&self, scan: &Scan, best: &Candidate, min_gain: f64) -> Option<Candidate> {
-        let bound = |p: &Pose2| self.verifier.score_bound(scan, p);
+        // The climb counts strict hits only: endpoints in unknown cells near a wall count for the
+        // score, but they are as near a wall a few centimetres off as at the optimum.
+        let bound = |p: &Pose2| self.verifier.score_bounds(scan, p).1;
         let (mut pose, mut value) = (best.map_from_laser, bound(&best.map_from_laser));
         for (step_m, step_rad) in [(0.05, 0.5f64.to_radians()), (0.025, 0.25f64.to_radians())] {
             for _ in 0..20 {
@@ -598,7 +605,7 @@ impl MapIndex {
             }
         }
         let score = self.verifier.score(scan, &pose);
-        (score.score >= best.score.score + min_gain).then(|| Candidate {
+        (score.strict_score >= best.score.strict_score + min_gain).then(|| Candidate {
             map_from_laser: pose,
             score,
             ..best.clone()
@@ -611,12 +618,16 @@ impl MapIndex {
     /// reported are those over exact scores (ties included: the bound never falls below its score).
     fn settle(&self, scan: &Scan, candidates: &mut [Candidate]) {
         loop {
-            let decision = self.decide(candidates);
-            let Some(i) = [decision.best, decision.runner_up]
-                .into_iter()
-                .flatten()
-                .find(|&i| !candidates[i].settled)
-            else {
+            let (decision, strict) = (self.decide(candidates), self.decide_strictly(candidates));
+            let Some(i) = [
+                decision.best,
+                decision.runner_up,
+                strict.best,
+                strict.runner_up,
+            ]
+            .into_iter()
+            .flatten()
+            .find(|&i| !candidates[i].settled) else {
                 return;
             };
             candidates[i].score = self.verifier.score(scan, &candidates[i].map_from_laser);
@@ -635,12 +646,28 @@ impl MapIndex {
             .iter()
             .map(|c| (c.map_from_laser, c.score))
             .collect();
-        let mut decision = self.verifier.decide(&scored);
+        self.decide_on(candidates, &scored)
+    }
+
+    /// [`decide`](Self::decide) on the strict scores ([`PoseScore::strict_score`]).
+    fn decide_strictly(&self, candidates: &[Candidate]) -> Decision {
+        let scored: Vec<(Pose2, PoseScore)> = candidates
+            .iter()
+            .map(|c| (c.map_from_laser, c.score.strict()))
+            .collect();
+        self.decide_on(candidates, &scored)
+    }
+
+    fn decide_on(&self, candidates: &[Candidate], scored: &[(Pose2, PoseScore)]) -> Decision {
+        let mut decision = self.verifier.decide(scored);
         if let (Status::Ambiguous, Some(best), Some(runner)) =
             (decision.status, decision.best, decision.runner_up)
         {
-            let margin = candidates[best].score.score - candidates[runner].score.score;
-            if margin >= self.layering.agreed_min_margin
+            let margin = scored[best].1.score - scored[runner].1.score;
+            if self
+                .layering
+                .agreed_min_margin
+                .is_some_and(|min_margin| margin >= min_margin)
                 && self.paths_agree(candidates, best)
                 && !self.paths_agree(candidates, runner)
             {
@@ -669,14 +696,14 @@ impl MapIndex {
         if tiers.iter().all(|t| scan_keypoints < t.min_keypoints) {
             return false;
         }
-        let decision = self.decide(candidates);
+        let decision = self.decide_strictly(candidates);
         let Some(best) = decision.best else {
             return false;
         };
-        let best_score = candidates[best].score.score;
+        let best_score = candidates[best].score.strict_score;
         let runner = decision
             .runner_up
-            .map_or(0.0, |i| candidates[i].score.score);
+            .map_or(0.0, |i| candidates[i].score.strict_score);
         let margin = best_score - runner;
         decision.status == Status::Localized
             && tiers.iter().any(|t| {
@@ -763,6 +790,8 @@ mod tests {
                 through_wall_fraction: 0.0,
                 laser_in_free_space: true,
                 score,
+                strict_hit_fraction: score,
+                strict_score: score,
             },
             settled: true,
             method,
@@ -825,13 +854,18 @@ mod tests {
                 .collect();
             let mut lazy: Vec<Candidate> = exact
                 .iter()
-                .map(|c| Candidate {
-                    score: PoseScore {
-                        score: index.verifier.score_bound(&scan, &c.map_from_laser),
-                        ..c.score
-                    },
-                    settled: false,
-                    ..c.clone()
+                .map(|c| {
+                    let (score, strict_score) =
+                        index.verifier.score_bounds(&scan, &c.map_from_laser);
+                    Candidate {
+                        score: PoseScore {
+                            score,
+                            strict_score,
+                            ..c.score
+                        },
+                        settled: false,
+                        ..c.clone()
+                    }
                 })
                 .collect();
             index.settle(&scan, &mut lazy);
@@ -883,7 +917,9 @@ mod tests {
 
     #[test]
     fn a_near_tie_is_localized_only_when_both_paths_agree_on_the_best_alone() {
-        let index = index();
+        let mut config = LocalizerConfig::default();
+        config.layering.agreed_min_margin = Some(0.02);
+        let index = MapIndex::build(&room(), &config).unwrap();
         let (cif, bnb) = (PathName::Cif, PathName::Bnb);
         // 0.05 apart: below min_margin (0.08), above agreed_min_margin (0.02).
         let status = |candidates: &[Candidate]| index.decide(candidates).status;
@@ -893,6 +929,8 @@ mod tests {
             candidate(4.0, 0.85, bnb),
         ];
         assert_eq!(status(&agreed_best), Status::Localized);
+        // The rule is off by default.
+        assert_eq!(self::index().decide(&agreed_best).status, Status::Ambiguous);
         let both_agreed = [
             candidate(1.0, 0.90, bnb),
             candidate(1.05, 0.88, cif),

@@ -20,6 +20,29 @@ use serde::{Deserialize, Serialize};
 pub struct VerifyConfig {
     /// An endpoint within this distance of an occupied cell counts as explained [m].
     pub hit_distance_m: f64,
+    /// An endpoint in an unknown cell within this distance of an occupied cell also counts as
+    /// explained [m]: a surface the map saw only sparsely is a scatter of occupied cells with unknown
+    /// ones between, and an endpoint on it often lands a few cells from the nearest occupied one.
+    /// `hit_distance_m` or less turns this off. Default 0.2.
+    ///
+    /// The ACES case's map is like that in its rooms: of the whole case's 10 lost 180-degree twins,
+    /// the truth put more endpoints in unknown cells than the wrong twin in 8 (medians 19 % and 10 %
+    /// of the valid beams), mostly within 0.3 m of an occupied cell (query 79: 56 of 57, the twin 7
+    /// of 18). Measured 2026-12-18 (`auto`, two workers, with `layering.agreed_min_margin` off; right
+    /// / wrong answers against 0.1, which was the rule before):
+    /// - the whole cases: Intel 279 / 3 of 292 instead of 280 / 2, ACES 87 / 0 of 104 instead of
+    ///   80 / 2 (76.9 -> 83.7 % right);
+    /// - the report's 422 queries 365 / 3 instead of 361 / 5; every 7th query (203) 179 / 3 instead
+    ///   of 177 / 3; every 5th (567) 486 / 7 instead of 481 / 10.
+    ///
+    /// 0.25 did about as well on the cases (Intel 279 / 3, ACES 88 / 1) and worse elsewhere (the
+    /// report's queries 365 / 5, every 7th 178 / 5, every 5th 485 / 7). Counting such an endpoint
+    /// only when its beam, continued, reaches the occupied cells (a wall seen from its far side)
+    /// gained nothing on ACES: the occupied cells lie beside those endpoints, not behind them. The
+    /// fast path's acceptance tiers, the fallback's seed and the pose polish keep the strict hits
+    /// ([`PoseScore::strict_score`]), on which they were tuned; with the new hits for them too, at
+    /// 0.25, a 180-degree twin 4.4 m off passed a tier on the Intel case (query 18).
+    pub unknown_hit_distance_m: f64,
     /// A beam passes through a wall when an occupied cell lies on it more than this before its
     /// endpoint [m]: covers the wall thickness and pose error.
     pub through_wall_margin_m: f64,
@@ -52,6 +75,7 @@ impl Default for VerifyConfig {
     fn default() -> Self {
         Self {
             hit_distance_m: 0.1,
+            unknown_hit_distance_m: 0.2,
             through_wall_margin_m: 0.3,
             through_wall_penalty: 2.0,
             max_check_range_m: 30.0,
@@ -82,6 +106,7 @@ impl VerifyConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let fields = [
             ("hit_distance_m", self.hit_distance_m),
+            ("unknown_hit_distance_m", self.unknown_hit_distance_m),
             ("through_wall_margin_m", self.through_wall_margin_m),
             ("through_wall_penalty", self.through_wall_penalty),
             ("max_check_range_m", self.max_check_range_m),
@@ -117,6 +142,31 @@ pub struct PoseScore {
     pub laser_in_free_space: bool,
     /// `hit_fraction - penalty * through_wall_fraction`, or 0 when the laser is not in free space.
     pub score: f64,
+    /// [`hit_fraction`](Self::hit_fraction) counting only endpoints within `hit_distance_m` of an
+    /// occupied cell (none in unknown cells near one).
+    pub strict_hit_fraction: f64,
+    /// [`score`](Self::score) from `strict_hit_fraction`.
+    pub strict_score: f64,
+}
+
+/// How the map explains one endpoint.
+enum Hit {
+    /// Within `hit_distance_m` of an occupied cell.
+    Strict,
+    /// In an unknown cell within `unknown_hit_distance_m` of one.
+    NearUnknown,
+    Miss,
+}
+
+impl PoseScore {
+    /// The score as the strict one: `score` and `hit_fraction` replaced by their strict forms.
+    pub fn strict(&self) -> PoseScore {
+        PoseScore {
+            score: self.strict_score,
+            hit_fraction: self.strict_hit_fraction,
+            ..*self
+        }
+    }
 }
 
 /// The map side of verification, built once per map.
@@ -154,6 +204,7 @@ impl Verifier {
         let laser = Point2::from(map_from_laser.translation.vector);
         let laser_in_free_space = self.laser_may_stand(&laser);
         let (mut valid, mut hits, mut checked, mut through) = (0usize, 0usize, 0usize, 0usize);
+        let mut strict_hits = 0usize;
         let step_min = 0.5 * self.grid.resolution_m();
         let laser_heading = heading(map_from_laser);
         for i in 0..scan.len() {
@@ -163,8 +214,10 @@ impl Verifier {
             valid += 1;
             let a = scan.beam_angle(i) + laser_heading;
             let direction = nalgebra::Vector2::new(a.cos(), a.sin());
-            if self.is_hit(&(laser + direction * r)) {
-                hits += 1;
+            match self.hit(&(laser + direction * r)) {
+                Hit::Strict => (hits, strict_hits) = (hits + 1, strict_hits + 1),
+                Hit::NearUnknown => hits += 1,
+                Hit::Miss => {}
             }
             if r > c.max_check_range_m || r <= c.through_wall_margin_m {
                 continue;
@@ -191,20 +244,27 @@ impl Verifier {
                 through_wall_fraction: 0.0,
                 laser_in_free_space,
                 score: 0.0,
+                strict_hit_fraction: 0.0,
+                strict_score: 0.0,
             };
         }
         let hit_fraction = hits as f64 / valid as f64;
+        let strict_hit_fraction = strict_hits as f64 / valid as f64;
         let through_wall_fraction = through as f64 / checked.max(1) as f64;
-        let score = if laser_in_free_space {
-            (hit_fraction - c.through_wall_penalty * through_wall_fraction).max(0.0)
-        } else {
-            0.0
+        let penalised = |fraction: f64| {
+            if laser_in_free_space {
+                (fraction - c.through_wall_penalty * through_wall_fraction).max(0.0)
+            } else {
+                0.0
+            }
         };
         PoseScore {
             hit_fraction,
             through_wall_fraction,
             laser_in_free_space,
-            score,
+            score: penalised(hit_fraction),
+            strict_hit_fraction,
+            strict_score: penalised(strict_hit_fraction),
         }
     }
 
@@ -212,26 +272,38 @@ impl Verifier {
     /// the hit fraction when the laser is in free space (the score subtracts the through-wall penalty
     /// from it), 0 otherwise (the score is 0 then too). No sphere tracing.
     pub fn score_bound(&self, scan: &Scan, map_from_laser: &Pose2) -> f64 {
+        self.score_bounds(scan, map_from_laser).0
+    }
+
+    /// Upper bounds of `score` and of `strict_score`: [`score_bound`](Self::score_bound) and the
+    /// strict hit fraction under the same rule.
+    pub fn score_bounds(&self, scan: &Scan, map_from_laser: &Pose2) -> (f64, f64) {
         let laser = Point2::from(map_from_laser.translation.vector);
         if !self.laser_may_stand(&laser) {
-            return 0.0;
+            return (0.0, 0.0);
         }
         let laser_heading = heading(map_from_laser);
-        let (mut valid, mut hits) = (0usize, 0usize);
+        let (mut valid, mut hits, mut strict_hits) = (0usize, 0usize, 0usize);
         for i in 0..scan.len() {
             let Some(r) = scan.valid_range(i) else {
                 continue;
             };
             valid += 1;
             let a = scan.beam_angle(i) + laser_heading;
-            if self.is_hit(&(laser + nalgebra::Vector2::new(a.cos(), a.sin()) * r)) {
-                hits += 1;
+            let direction = nalgebra::Vector2::new(a.cos(), a.sin());
+            match self.hit(&(laser + direction * r)) {
+                Hit::Strict => (hits, strict_hits) = (hits + 1, strict_hits + 1),
+                Hit::NearUnknown => hits += 1,
+                Hit::Miss => {}
             }
         }
         if valid == 0 {
-            0.0
+            (0.0, 0.0)
         } else {
-            hits as f64 / valid as f64
+            (
+                hits as f64 / valid as f64,
+                strict_hits as f64 / valid as f64,
+            )
         }
     }
 
@@ -246,10 +318,22 @@ impl Verifier {
     }
 
     /// Whether a beam's endpoint (map frame) lies within `hit_distance_m` of an occupied cell.
-    fn is_hit(&self, end: &Point2<f64>) -> bool {
-        self.distances
-            .at_point(end)
-            .is_some_and(|d| d as f64 <= self.config.hit_distance_m)
+    /// How a beam's endpoint (map frame) is explained by the map.
+    fn hit(&self, end: &Point2<f64>) -> Hit {
+        let c = &self.config;
+        match self.distances.at_point(end) {
+            Some(d) if d as f64 <= c.hit_distance_m => Hit::Strict,
+            Some(d)
+                if d as f64 <= c.unknown_hit_distance_m
+                    && self
+                        .grid
+                        .world_to_cell(end)
+                        .is_some_and(|cell| self.grid.state(cell) == CellState::Unknown) =>
+            {
+                Hit::NearUnknown
+            }
+            _ => Hit::Miss,
+        }
     }
 
     /// Whether the laser may stand at a point: inside the grid and not in an occupied cell. Unknown
@@ -476,6 +560,11 @@ mod tests {
             let score = verifier.score(&scan, &pose);
             let bound = verifier.score_bound(&scan, &pose);
             assert!(bound >= score.score, "{bound} < {score:?}");
+            let (_, strict_bound) = verifier.score_bounds(&scan, &pose);
+            assert!(
+                strict_bound >= score.strict_score,
+                "{strict_bound} < {score:?}"
+            );
             if score.laser_in_free_space {
                 assert_eq!(bound, score.hit_fraction, "{score:?}");
                 penalised += usize::from(score.score < score.hit_fraction);
@@ -488,6 +577,70 @@ mod tests {
     }
 
     #[test]
+    fn endpoints_in_unknown_cells_near_a_wall_are_hits_and_in_free_cells_misses() {
+        let grid = room();
+        let pose = pose2(6.5, 2.2, 0.3);
+        let scan = simulate(&grid, &pose);
+        // The map holds the room's outer walls 0.2 m too far out and knows nothing of the 0.2 m in
+        // front of them: every endpoint on them lands in an unknown cell 0.15-0.25 m from the
+        // nearest occupied one.
+        let mut far_faces = OccupancyGrid::filled(
+            grid.width() + 8,
+            grid.height() + 8,
+            grid.resolution_m(),
+            pose2(-1.2, -1.2, 0.0),
+            UNKNOWN,
+        )
+        .unwrap();
+        for row in 0..far_faces.height() {
+            for col in 0..far_faces.width() {
+                let cell = Cell { col, row };
+                let p = far_faces.cell_center(cell);
+                let outer_wall = (-0.23..=10.23).contains(&p.x)
+                    && (-0.23..=4.23).contains(&p.y)
+                    && !((-0.17..=10.17).contains(&p.x) && (-0.17..=4.17).contains(&p.y));
+                let inside = (0.03..=9.97).contains(&p.x) && (0.03..=3.97).contains(&p.y);
+                let inner_wall = (p.x - 8.0).abs() < 0.03 && (0.0..1.5).contains(&p.y);
+                if outer_wall || inner_wall {
+                    far_faces.set(cell, OCCUPIED);
+                } else if inside {
+                    far_faces.set(cell, FREE);
+                }
+            }
+        }
+        let config = |unknown_hit_distance_m| VerifyConfig {
+            unknown_hit_distance_m,
+            ..VerifyConfig::default()
+        };
+        let tolerant = Verifier::new(&far_faces, config(0.25))
+            .unwrap()
+            .score(&scan, &pose);
+        let strict = Verifier::new(&far_faces, config(0.1))
+            .unwrap()
+            .score(&scan, &pose);
+        assert!(tolerant.hit_fraction > 0.95, "{tolerant:?}");
+        assert!(strict.hit_fraction < 0.3, "{strict:?}");
+        assert_eq!(tolerant.strict_score, strict.score);
+        // The same endpoints in known free space 0.2 m before a wall are misses: the map saw
+        // through there.
+        let mut seen = far_faces.clone();
+        for row in 0..seen.height() {
+            for col in 0..seen.width() {
+                let cell = Cell { col, row };
+                let p = seen.cell_center(cell);
+                let gap = (-0.17..=10.17).contains(&p.x) && (-0.17..=4.17).contains(&p.y);
+                if gap && seen.state(cell) == CellState::Unknown {
+                    seen.set(cell, FREE);
+                }
+            }
+        }
+        let through = Verifier::new(&seen, config(0.25))
+            .unwrap()
+            .score(&scan, &pose);
+        assert!(through.hit_fraction < 0.3, "{through:?}");
+    }
+
+    #[test]
     fn decision_abstains_when_the_runner_up_is_as_good() {
         let grid = room();
         let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
@@ -496,6 +649,8 @@ mod tests {
             through_wall_fraction: 0.0,
             laser_in_free_space: true,
             score,
+            strict_hit_fraction: score,
+            strict_score: score,
         };
         let a = pose2(2.0, 2.0, 0.0);
         let near_a = pose2(2.1, 2.0, 0.02);
@@ -519,6 +674,8 @@ mod tests {
             through_wall_fraction: (hit_fraction - score) / 2.0,
             laser_in_free_space: true,
             score,
+            strict_hit_fraction: hit_fraction,
+            strict_score: score,
         };
         let d = verifier.decide(&[(a, weak(0.35, 0.75)), (far, weak(0.05, 0.4))]);
         assert_eq!((d.status, d.best), (Status::Localized, Some(0)));

@@ -131,10 +131,10 @@ fn intel_case_queries_stay_right() {
 }
 
 /// The diagnosis names the stage that lost a real query's right answer. ACES case, measured
-/// 2026-12-15 (`auto`): query 78's truth refined by ICP scores 0.51 while a wrong pose 26 m away
-/// scores 0.72 (verification); query 204's truth would win (0.55 against 0.41) but its hypothesis
-/// ranks 16th, below the 12 refined (ranked out); query 82's best is right but a 180-degree twin
-/// comes within 0.02 (decision); query 0 is answered right (no diagnosis).
+/// 2026-12-18 (`auto`): query 97's truth refined by ICP scores 0.74 while its 180-degree twin 33 m
+/// away scores 0.82 (verification); query 204's truth would win (0.67 against 0.45) but its
+/// hypothesis ranks 16th, below the 12 refined (ranked out); query 82's best is right but a
+/// 180-degree twin comes within 0.04 (decision); query 0 is answered right (no diagnosis).
 #[test]
 fn the_diagnosis_names_the_stage_that_lost_the_answer() {
     let (dir, grid, scans) = case_map_and_scans("aces");
@@ -152,8 +152,8 @@ fn the_diagnosis_names_the_stage_that_lost_the_answer() {
             tolerance,
         )
     };
-    let d78 = diagnose(78).expect("query 78 is not answered right");
-    assert_eq!(d78.lost_at, LostAt::Verification, "{d78:?}");
+    let d97 = diagnose(97).expect("query 97 is not answered right");
+    assert_eq!(d97.lost_at, LostAt::Verification, "{d97:?}");
     let d204 = diagnose(204).expect("query 204 is not answered right");
     assert_eq!(d204.lost_at, LostAt::RankedOut, "{d204:?}");
     assert!(d204.truth_rank.is_some_and(|r| r >= 12), "{d204:?}");
