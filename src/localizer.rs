@@ -635,8 +635,9 @@ impl MapIndex {
         }
     }
 
-    /// The decision over verified candidates (indices into `candidates`): the verifier's, except that a
-    /// near-tie is `localized` when the two paths agree on the best pose and not on the runner-up. Two
+    /// The decision over verified candidates (indices into `candidates`): the verifier's, except that,
+    /// when `layering.agreed_min_margin` is set (it is off by default), a near-tie is `localized` when
+    /// the two paths agree on the best pose and not on the runner-up. Two
     /// independent searches (keypoint matching and exhaustive correlation) converging after ICP are
     /// evidence the scores alone lack. In the near-ties (margin < 0.08) of every 5th query of the shared
     /// buildings where one of best and runner-up was right, only the right one was agreed 16 times and
