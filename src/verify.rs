@@ -149,15 +149,6 @@ pub struct PoseScore {
     pub strict_score: f64,
 }
 
-/// How the map explains one endpoint.
-enum Hit {
-    /// Within `hit_distance_m` of an occupied cell.
-    Strict,
-    /// In an unknown cell within `unknown_hit_distance_m` of one.
-    NearUnknown,
-    Miss,
-}
-
 impl PoseScore {
     /// The score as the strict one: `score` and `hit_fraction` replaced by their strict forms.
     pub fn strict(&self) -> PoseScore {
@@ -167,6 +158,15 @@ impl PoseScore {
             ..*self
         }
     }
+}
+
+/// How the map explains one endpoint.
+enum Hit {
+    /// Within `hit_distance_m` of an occupied cell.
+    Strict,
+    /// In an unknown cell within `unknown_hit_distance_m` of one.
+    NearUnknown,
+    Miss,
 }
 
 /// The map side of verification, built once per map.
