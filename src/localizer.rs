@@ -56,16 +56,19 @@ pub struct LayeringConfig {
     pub accept_tiers: Vec<AcceptTier>,
     /// Scans with fewer valid beams are `not_found` at once.
     pub min_valid_beams: usize,
-    /// The fallback's initial bound is the fast path's best pose scored by branch and bound, times this
+    /// The fallback's initial bound is the fast path's best pose (by the strict score) scored by
+    /// branch and bound, times this
     /// (0 disables the seed). At 1 the fallback looks only for poses at least as good, in its own
     /// score, as the fast path's best; the runner-ups it then no longer finds are the fast path's.
     pub bnb_bound_factor: f64,
     /// When set, a near-tie (margin below `verify.min_margin`) is still `localized` when its margin
     /// reaches this and both paths reached the best pose but not the runner-up. Default `None` (off).
     pub agreed_min_margin: Option<f64>,
-    /// When set, a `localized` answer's pose is polished: a hill climb of the verifier's hit
+    /// When set, a `localized` answer's pose is polished: a hill climb of the verifier's strict hit
     /// fraction in steps of 0.05 m and 0.5 degrees (then halved once) from the refined pose, taken
-    /// when the verifier's score rises by at least this (the decision is not retaken). ICP's optimum
+    /// when the verifier's strict score rises by at least this (the decision is not retaken). With
+    /// the unknown-cell hits in the climb (`verify.unknown_hit_distance_m` 0.25, 2026-12-18) case
+    /// intel query 66 stayed 3.2 degrees off, a wrong answer. ICP's optimum
     /// can sit away from the verifier's (clutter pulls it): on case intel query 66 ICP started at the
     /// truth converges 3.2 degrees off, where the verifier scores 0.656 against 0.772 at the truth.
     /// Default 0.05. Measured 2026-12-15 (`auto`): on the report's queries one wrong answer became
@@ -577,8 +580,7 @@ impl MapIndex {
     /// gain `min_gain` in the verifier's score. Its covariance stays ICP's at the refined pose, a few
     /// centimetres or tenths of a degree away.
     fn polish(&self, scan: &Scan, best: &Candidate, min_gain: f64) -> Option<Candidate> {
-        // The climb counts strict hits only: endpoints in unknown cells near a wall count for the
-        // score, but they are as near a wall a few centimetres off as at the optimum.
+        // Strict hits only (see `LayeringConfig::polish_min_gain`).
         let bound = |p: &Pose2| self.verifier.score_bounds(scan, p).1;
         let (mut pose, mut value) = (best.map_from_laser, bound(&best.map_from_laser));
         for (step_m, step_rad) in [(0.05, 0.5f64.to_radians()), (0.025, 0.25f64.to_radians())] {

@@ -268,15 +268,10 @@ impl Verifier {
         }
     }
 
-    /// An upper bound of [`score`](Self::score)`(scan, map_from_laser).score` at a tenth of its cost:
-    /// the hit fraction when the laser is in free space (the score subtracts the through-wall penalty
-    /// from it), 0 otherwise (the score is 0 then too). No sphere tracing.
-    pub fn score_bound(&self, scan: &Scan, map_from_laser: &Pose2) -> f64 {
-        self.score_bounds(scan, map_from_laser).0
-    }
-
-    /// Upper bounds of `score` and of `strict_score`: [`score_bound`](Self::score_bound) and the
-    /// strict hit fraction under the same rule.
+    /// Upper bounds of [`score`](Self::score)`(scan, map_from_laser).score` and `.strict_score` at a
+    /// tenth of its cost: the hit fraction and the strict hit fraction when the laser is in free space
+    /// (the scores subtract the through-wall penalty from them), 0 otherwise (the scores are 0 then
+    /// too). No sphere tracing.
     pub fn score_bounds(&self, scan: &Scan, map_from_laser: &Pose2) -> (f64, f64) {
         let laser = Point2::from(map_from_laser.translation.vector);
         if !self.laser_may_stand(&laser) {
@@ -354,8 +349,9 @@ impl Verifier {
 
     /// Decides from scored poses: the best, its best distinct runner-up, and the status.
     ///
-    /// A miss counts the same wherever its endpoint lands. Measured and not adopted (2026-12-18,
-    /// `auto`, two workers): a miss in an unknown cell (the map never saw there) counting only a
+    /// Every miss counts the same, in known free space or in unknown space. Measured and not adopted
+    /// (2026-12-18, `auto`, two workers, with the strict hits of that time, before
+    /// `unknown_hit_distance_m`): a miss in an unknown cell (the map never saw there) counting only a
     /// weight w in the hit fraction's denominator. On 8 of the whole ACES case's 10 lost
     /// 180-degree twins the true pose puts more of its endpoints in unknown cells than the wrong twin
     /// (medians 19 % and 10 %).
@@ -558,9 +554,8 @@ mod tests {
                 rng.random_range(-3.2..3.2),
             );
             let score = verifier.score(&scan, &pose);
-            let bound = verifier.score_bound(&scan, &pose);
+            let (bound, strict_bound) = verifier.score_bounds(&scan, &pose);
             assert!(bound >= score.score, "{bound} < {score:?}");
-            let (_, strict_bound) = verifier.score_bounds(&scan, &pose);
             assert!(
                 strict_bound >= score.strict_score,
                 "{strict_bound} < {score:?}"
@@ -582,7 +577,7 @@ mod tests {
         let pose = pose2(6.5, 2.2, 0.3);
         let scan = simulate(&grid, &pose);
         // The map holds the room's outer walls 0.2 m too far out and knows nothing of the 0.2 m in
-        // front of them: every endpoint on them lands in an unknown cell 0.15-0.25 m from the
+        // front of them: every endpoint on them lands in an unknown cell about 0.2 m from the
         // nearest occupied one.
         let mut far_faces = OccupancyGrid::filled(
             grid.width() + 8,
