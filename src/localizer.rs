@@ -47,6 +47,20 @@ pub struct LayeringConfig {
     ///   candidate becomes the best or the runner-up: refinement proper took 0.6x the time, but
     ///   the re-refinements gave it back (the fast path's total was unchanged back to back), and
     ///   outcomes moved both ways.
+    /// - Refinement in two stages (2026-12-18): 4 ICP iterations for each of the 12, then to the
+    ///   end only those whose score bound there reached the best exact score so far less 0.3 (in
+    ///   the full or the strict score), the others kept as candidates at their coarse pose, with
+    ///   the bound there. Refinement took 0.65x the time on the Intel case's queries and 0.75-0.8x
+    ///   on ACES (the fast path 0.8-0.9x), and on every 7th query (203) no outcome of `auto` or `cif`
+    ///   changed; but on every 5th (567) `auto` turned freiburg-079 query 400 from right to wrong.
+    ///   Its fast path's runner-up, refined, scores 0.47 against the wrong best's 0.57, which keeps
+    ///   the third tier (margin 0.2) shut; after 4 iterations that hypothesis's bound was under
+    ///   0.27, so it was left behind, the margin became 0.33 and the fast path answered alone. A
+    ///   coarse bound does not bound the refined score, and the tiers read margins of 0.2-0.25.
+    ///   Offline, on the cases' queries, a band wide enough to keep every hypothesis that ends
+    ///   within 0.3 of the best would finish 47 % of them (0.4 after 6 iterations) to 58 % (0.5
+    ///   after 8). Of the 12 refined poses only 5-8 % end within 1-10 cm of an earlier one, so
+    ///   stopping runs that meet one saves little too.
     pub max_cif_hypotheses: usize,
     /// Candidates of branch and bound refined and verified.
     pub max_bnb_candidates: usize,

@@ -259,6 +259,9 @@ struct MapPair {
 /// The pairs bucketed by distance and by both relative directions: a scan pair looks up only the
 /// buckets its tolerances reach, not every pair of similar length (a distance window alone held
 /// ~3000 map pairs per scan pair on Intel, nearly all rejected by the direction check).
+/// Buckets of half or a third of the tolerances (2026-12-18, the ACES case's queries) gave the same
+/// hypotheses with the pair stage at about 1.1x and 1.3x the time: its time is in the 12 thousand
+/// proposals per scan (each scored, fitted and then clustered), not in the buckets' inspection.
 #[derive(Debug, Clone)]
 struct PairIndex {
     /// Sorted by bucket, then by ends.
@@ -1058,6 +1061,12 @@ struct Proposal {
 
 /// Greedy clustering: best proposals first, each joins the first earlier cluster within the tolerances.
 /// Returns the best `max` clusters, ranked, and how many there were.
+///
+/// On the ACES case's queries (2026-12-18) this is about a third of the hypothesis time (12 thousand
+/// proposals per scan; the sort about a quarter of it), spent mostly in memory reads of proposals,
+/// cells and clusters. A dense array of cells over the proposals' extent instead of the hash map,
+/// with the loop reading the proposals in sorted order instead of gathering them first, gave the
+/// same hypotheses at 1.0-1.05x the hypothesis time over three alternating runs.
 fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hypothesis>, usize) {
     // Order: score descending, then translation x, y and the correspondences. The key orders distinct
     // proposals totally (equal keys mean equal correspondences, hence the same fit), so an unstable
