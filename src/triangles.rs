@@ -57,8 +57,13 @@ pub struct TriangleConfig {
     pub viewpoint_spacing_m: f64,
     /// At most this many viewpoints: a map whose lattice holds more is observed from a wider lattice
     /// (the spacing grows until the count fits), so indexing time stays bounded on large maps. Default
-    /// 8000: above every indoor map of the shared data (the Infinite Corridor has the most), while the
-    /// 275 x 255 m Freiburg campus (79k viewpoints at 0.5 m, 196 s) gets about 1.6 m.
+    /// 6100: above every indoor map of the shared data (the Infinite Corridor has the most, 6035),
+    /// while the 275 x 255 m Freiburg campus (79k viewpoints at 0.5 m, 196 s) gets about 1.75 m. At
+    /// 8000 (until 2026-12-18; campus 7746 viewpoints at 1.55 m) the campus took 24-26 s to index on
+    /// one thread and 28-32 s on slow days, at the 30 s limit: its open space makes a viewpoint cost
+    /// about 3 ms, against 1.5 for the corridor. At 6100, on 60 of its queries (2026-12-18, one thread):
+    /// indexing 19.4 s against 24.0, `auto` 78.3 % right / 3.3 % wrong for both, `cif` 51.7 / 5.0
+    /// against 53.3 / 3.3 (one answer).
     pub max_viewpoints: usize,
     /// Smallest distance of a viewpoint from the nearest occupied cell [m]; viewpoints sit only on free
     /// cells. Default 0.3 (a robot's laser is never inside a wall).
@@ -124,7 +129,7 @@ impl Default for TriangleConfig {
     fn default() -> Self {
         Self {
             viewpoint_spacing_m: 0.5,
-            max_viewpoints: 8000,
+            max_viewpoints: 6100,
             min_clearance_m: 0.3,
             virtual_beams: 720,
             virtual_range_max_m: 30.0,
