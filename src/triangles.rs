@@ -115,6 +115,10 @@ pub struct TriangleConfig {
     /// 422 queries: hypotheses 0.7x, `auto` 85.3 % right / 1.4 % wrong as at 0, but 39 outcomes of
     /// `auto` and `cif` changed both ways; 0.6: 84.4 / 1.7 %. 0.4 (2026-12-15, two workers): `auto`
     /// 85.5 / 1.4 % against 85.5 / 1.2 %, `cif` 73.5 / 5.0 against 73.9 / 4.5, `cif` median 0.89x.
+    /// Keeping instead only the best 16 (24) geometric matches of each scan pair by this score
+    /// (2026-12-18, the whole cases): hypotheses 0.6-0.75x, the fast path's median 0.8-0.9x, but
+    /// `auto` went from 279 right / 3 wrong (Intel) and 87 / 0 (ACES) to 279 / 4 and 87 / 1 (279 / 3
+    /// and 86 / 2), `cif` on ACES from 0 to 4 wrong: the low-scored matches carry support too.
     pub min_pair_score: f64,
     /// Hypotheses closer than this in translation [m] (and `cluster_angle_rad` in heading) are one.
     /// Default 0.3.
