@@ -80,7 +80,9 @@ pub struct TriangleConfig {
     pub min_views: usize,
     /// Shortest triangle side and pair distance [m]. Default 1.5 (team measurement; paper 3).
     pub min_side_m: f64,
-    /// Longest triangle side and pair distance [m]. Default 15 (team measurement; paper 10).
+    /// Longest triangle side and pair distance [m]. Default 15 (team measurement; paper 10). Pairs
+    /// alone held to 10 (8) m (2026-12-18, the cases, `cif`): Intel 247 right / 16 wrong (244 / 17)
+    /// and ACES 75 / 5 (75 / 9) against 248 / 16 and 76 / 0: the long pairs are the telling ones.
     pub max_side_m: f64,
     /// Largest difference of a side or pair distance between scan and map [m]. Default 0.2 (team
     /// measurement; paper 0.1).
