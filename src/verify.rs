@@ -312,8 +312,7 @@ impl Verifier {
                 .is_some_and(|d| d as f64 >= self.config.min_clearance_m)
     }
 
-    /// Whether a beam's endpoint (map frame) lies within `hit_distance_m` of an occupied cell.
-    /// How a beam's endpoint (map frame) is explained by the map.
+    /// How the map explains a beam's endpoint (map frame).
     fn hit(&self, end: &Point2<f64>) -> Hit {
         let c = &self.config;
         match self.distances.at_point(end) {
