@@ -45,6 +45,17 @@ pub struct VerifyConfig {
     pub unknown_hit_distance_m: f64,
     /// A beam passes through a wall when an occupied cell lies on it more than this before its
     /// endpoint [m]: covers the wall thickness and pose error.
+    ///
+    /// Measured and not adopted (2026-12-18): occupied cells of small 8-connected groups treated as
+    /// clutter (people, chairs) by the free-space checks. On freiburg-079 a run of queries (126-175
+    /// of the corrected log's second half) loses the truth this way: it keeps most endpoints on walls
+    /// (hit fraction 0.65-0.95) while 18-30 % of its beams cross small occupied specks around the
+    /// robot, so it scores 0.1-0.3. Groups under 10 cells made free for these checks: on every 5th
+    /// localizable query of freiburg-079 (335) `auto` went from 285 right / 7 wrong to 295 / 7, but
+    /// on the whole ACES case from 87 / 0 to 81 / 4 (5 cells: 79 / 3), whose sparsely seen walls
+    /// are such groups and tell its 180-degree twins apart. Linking groups within 0.2-0.3 m
+    /// (ACES 80-82 / 3) or making free only groups with no unknown cell beside them (freiburg-079
+    /// 286 / 7) lost the gain or kept the harm.
     pub through_wall_margin_m: f64,
     /// Score lost per unit share of beams through walls.
     pub through_wall_penalty: f64,
