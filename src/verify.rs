@@ -55,7 +55,12 @@ pub struct VerifyConfig {
     /// on the whole ACES case from 87 / 0 to 81 / 4 (5 cells: 79 / 3), whose sparsely seen walls
     /// are such groups and tell its 180-degree twins apart. Linking groups within 0.2-0.3 m
     /// (ACES 80-82 / 3) or making free only groups with no unknown cell beside them (freiburg-079
-    /// 286 / 7) lost the gain or kept the harm.
+    /// 286 / 7) lost the gain or kept the harm. Groups of at most 9 cells with at least 60 % of the
+    /// cells around them free (the sparse walls have unknown cells behind them), read through a mask
+    /// by the march: freiburg-079 293 / 8, the whole cases Intel 279 / 3 and ACES 89 / 1, but on the
+    /// report's 422 queries `auto` 364 / 3 against 365 / 3 (17 outcomes moved, both ways: the wrong
+    /// runner-ups that crossed specks rose too, and margins shrank) and `cif` 313 / 24 against
+    /// 312 / 20.
     pub through_wall_margin_m: f64,
     /// Score lost per unit share of beams through walls.
     pub through_wall_penalty: f64,
