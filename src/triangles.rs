@@ -476,6 +476,12 @@ pub struct MapFeatures {
     /// `cell(s2)` of each triangle, beside them: the binary searches within a run read these
     /// 4-byte keys instead of quantising each probed triangle's side.
     third_cells: Vec<i32>,
+    /// [`DirectionCodes`] of the second and third vertices' relative directions, beside the
+    /// triangles: a lookup reads these 2 bytes to skip the triangles of a run whose directions
+    /// cannot match (98 % of those inspected on the two cases' queries) instead of each triangle's
+    /// 36 bytes. The same hypotheses, in 0.8-0.9x the time over three alternating runs (the fast
+    /// path 0.92-0.95x; 2026-12-18).
+    direction_codes: Vec<[u8; 2]>,
     /// Where each `(cell(s0), cell(s1))` run of `triangles` starts: a dense table over the cells the
     /// triangles use, so a lookup binary-searches only its run instead of the whole list.
     runs: TriangleRuns,
@@ -669,6 +675,10 @@ impl MapFeatures {
         triangles.sort_by(|a, b| a.1.cmp(&b.1).then(a.0.vertices.cmp(&b.0.vertices)));
         let runs = TriangleRuns::new(&triangles.iter().map(|(_, k)| *k).collect::<Vec<_>>(), bins);
         let third_cells: Vec<i32> = triangles.iter().map(|(_, k)| k[3]).collect();
+        let direction_codes: Vec<[u8; 2]> = triangles
+            .iter()
+            .map(|(t, _)| [1, 2].map(|k| DirectionCodes::of(t.relative_rad[k] as f64)))
+            .collect();
         let mut triangles: Vec<MapTriangle> = triangles.into_iter().map(|(t, _)| t).collect();
         triangles.shrink_to_fit();
         let memory_bytes = keypoints.capacity() * std::mem::size_of::<MapKeypoint>()
@@ -676,6 +686,7 @@ impl MapFeatures {
             + pairs.pairs.capacity() * std::mem::size_of::<MapPair>()
             + pairs.starts.capacity() * std::mem::size_of::<u32>()
             + third_cells.capacity() * std::mem::size_of::<i32>()
+            + direction_codes.capacity() * std::mem::size_of::<[u8; 2]>()
             + runs.starts.capacity() * std::mem::size_of::<u32>();
         let stats = MapFeatureStats {
             keypoints: keypoints.len(),
@@ -689,6 +700,7 @@ impl MapFeatures {
             keypoints,
             triangles,
             third_cells,
+            direction_codes,
             runs,
             pairs,
             stats,
@@ -891,6 +903,8 @@ impl MapFeatures {
                 points: [0, 1, 2].map(|k| canon.points[(k + rot) % 3]),
             };
             let relative = triangle_relative(&rotated, &[dirs[0], dirs[1], dirs[2]]);
+            let codes =
+                [1, 2].map(|k| DirectionCodes::window(relative[k], c.direction_tolerance_rad));
             let lo = sides.map(|s| quantise(s - tol, tol));
             let hi = sides.map(|s| quantise(s + tol, tol));
             let runs = (lo[0]..=hi[0]).flat_map(|c0| {
@@ -905,8 +919,16 @@ impl MapFeatures {
                 let thirds = &self.third_cells[run.clone()];
                 let from = run.start + thirds.partition_point(|&c| c < lo[2]);
                 let to = run.start + thirds.partition_point(|&c| c <= hi[2]);
-                for tri in &self.triangles[from..to] {
+                for (tri, code) in self.triangles[from..to]
+                    .iter()
+                    .zip(&self.direction_codes[from..to])
+                {
                     stats.lookups += 1;
+                    if !(DirectionCodes::within(code[0], codes[0])
+                        && DirectionCodes::within(code[1], codes[1]))
+                    {
+                        continue;
+                    }
                     if (0..3).any(|k| (tri.sides_m[k] as f64 - sides[k]).abs() > tol) {
                         continue;
                     }
@@ -1009,6 +1031,37 @@ impl TriangleRuns {
             Some(i) => self.starts[i] as usize..self.starts[i + 1] as usize,
             None => 0..0,
         }
+    }
+}
+
+/// Directions quantised to 256 codes over the circle: a conservative test of "within the
+/// direction tolerance" on one byte, before the exact test on the triangle itself.
+struct DirectionCodes;
+
+impl DirectionCodes {
+    const COUNT: f64 = 256.0;
+
+    /// The code of an angle [rad].
+    fn of(angle: f64) -> u8 {
+        let width = 2.0 * PI / Self::COUNT;
+        floor_i64((angle + PI) / width).rem_euclid(256) as u8
+    }
+
+    /// `(first, span)`: every angle within `tolerance` of `angle` has a code in
+    /// `first, first + 1, ..., first + span` (mod 256); `span` 255 or more means any code.
+    fn window(angle: f64, tolerance: f64) -> (u8, u16) {
+        let width = 2.0 * PI / Self::COUNT;
+        // Two codes of slack: one for the floor of each end, one for rounding.
+        let reach = (tolerance / width).floor() + 2.0;
+        if reach.is_nan() || reach >= 128.0 {
+            return (0, u16::MAX);
+        }
+        let reach = reach as u8;
+        (Self::of(angle).wrapping_sub(reach), 2 * reach as u16)
+    }
+
+    fn within(code: u8, (first, span): (u8, u16)) -> bool {
+        code.wrapping_sub(first) as u16 <= span
     }
 }
 
@@ -1675,5 +1728,29 @@ mod tests {
         let (d, ra, rb) = pair_invariants(&pt(0.0, 0.0), 0.5, &pt(0.0, 2.0), -1.0);
         assert!((d - 2.0).abs() < 1e-12);
         assert!((ra - (0.5 - PI / 2.0)).abs() < 1e-12 && (rb - (-1.0 - PI / 2.0)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn direction_code_windows_hold_every_angle_within_the_tolerance_and_few_others() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (mut outside, mut passed) = (0, 0);
+        for _ in 0..100_000 {
+            let tol = [0.05, 20f64.to_radians(), 1.0][rng.random_range(0..3)];
+            // Angles as the triangles store them (f32) and as lookups compute them, wrapping.
+            let query = rng.random_range(-PI..PI);
+            let stored = wrap_angle(query + rng.random_range(-PI..PI)) as f32 as f64;
+            let window = DirectionCodes::window(query, tol);
+            let within = DirectionCodes::within(DirectionCodes::of(stored), window);
+            if angle_distance(query, stored) <= tol {
+                assert!(within, "query {query} stored {stored} tol {tol}");
+            } else {
+                outside += 1;
+                passed += usize::from(within);
+            }
+        }
+        // The test is a filter: most angles beyond the tolerance fail it.
+        assert!(passed * 5 < outside, "{passed} of {outside}");
+        assert!(DirectionCodes::within(0, DirectionCodes::window(0.3, 4.0)));
     }
 }
