@@ -490,9 +490,12 @@ struct NearestLookup {
     /// into `lists` when they do not, `u32::MAX` when none is within the padding (no correspondence
     /// can come from there) and on the outer ring, which no query reads. One read per query instead
     /// of nine over three rows: on the cases' queries the same answers, refinement 0.71-0.90x.
-    /// (Two more exact rewrites of the linearization showed no gain and were left out: accumulating
+    /// (Three more exact rewrites of the linearization showed no gain and were left out: accumulating
     /// only the Hessian's upper triangle, refinement 0.99-1.04x; storing each point beside its
-    /// normal, 1.13x over five alternating runs in which the unchanged hypotheses also took 1.12x.)
+    /// normal, 1.13x over five alternating runs in which the unchanged hypotheses also took 1.12x;
+    /// a copy of each list's points beside its indices, 1.06-1.15x over three, 2026-12-18. Two
+    /// thirds of the lookups on the cases' queries read a list: of 2 points for 29 %, 3 for 16 %,
+    /// 4 or more for 22 %.)
     neighbourhood: Vec<u32>,
     /// `count, index, index, ...` for each cell whose neighbourhood holds several points.
     lists: Vec<u32>,
