@@ -1039,27 +1039,29 @@ impl TriangleRuns {
 struct DirectionCodes;
 
 impl DirectionCodes {
-    const COUNT: f64 = 256.0;
+    const COUNT: u16 = 256;
 
     /// The code of an angle [rad].
     fn of(angle: f64) -> u8 {
-        let width = 2.0 * PI / Self::COUNT;
-        floor_i64((angle + PI) / width).rem_euclid(256) as u8
+        let width = 2.0 * PI / Self::COUNT as f64;
+        floor_i64((angle + PI) / width).rem_euclid(Self::COUNT as i64) as u8
     }
 
     /// `(first, span)`: every angle within `tolerance` of `angle` has a code in
-    /// `first, first + 1, ..., first + span` (mod 256); `span` 255 or more means any code.
+    /// `first, first + 1, ..., first + span` (mod 256); a window of half the circle or more
+    /// admits every code.
     fn window(angle: f64, tolerance: f64) -> (u8, u16) {
-        let width = 2.0 * PI / Self::COUNT;
+        let width = 2.0 * PI / Self::COUNT as f64;
         // Two codes of slack: one for the floor of each end, one for rounding.
         let reach = (tolerance / width).floor() + 2.0;
-        if reach.is_nan() || reach >= 128.0 {
+        if reach.is_nan() || reach >= (Self::COUNT / 2) as f64 {
             return (0, u16::MAX);
         }
         let reach = reach as u8;
         (Self::of(angle).wrapping_sub(reach), 2 * reach as u16)
     }
 
+    /// Whether `code` lies in the window `(first, span)` of [`window`](Self::window).
     fn within(code: u8, (first, span): (u8, u16)) -> bool {
         code.wrapping_sub(first) as u16 <= span
     }
