@@ -11,7 +11,7 @@
 //! Measured and not adopted (2026-12-18, `cif` on the whole cases): the dense term as the distance to
 //! the nearest map point read from a bilinearly interpolated distance transform, with its gradient
 //! (Fitzgibbon 2003's LM-ICP), instead of the nearest-point lookup and normals. An iteration costs
-//! about half as much, but runs took more of them (a median 26.5 instead of 21: the interpolated
+//! about 0.6 as much, but runs took more of them (a mean of 26.5 instead of 21: the interpolated
 //! field is only piecewise smooth, and the 1e-4 stop is rarely met), so refinement took 0.74-0.79x
 //! the time; Intel 249 right / 14 wrong against 248 / 16, ACES 76 / 2 against 76 / 0. With a 1e-3
 //! stop, refinement 0.6x and in `auto` Intel 280 / 3, ACES 85 / 1 against 279 / 3 and 87 / 0.
@@ -32,13 +32,14 @@ pub struct IcpConfig {
     /// the two cases' fast-path queries (2026-12-17) a refinement ran a median of 20 (Intel) and 21
     /// (ACES) iterations, and 25 % / 29 % of them stopped at this cap.
     ///
-    /// Those that reach the cap are mostly wrong hypotheses: a third of the points or fewer in
-    /// correspondence, sliding a centimetre per iteration with a cost that no longer falls. Stopping
-    /// a run once its cost per residual had fallen less than 1 % over 3 iterations at the final
-    /// correspondence distance (2026-12-18, `cif` on the whole cases) halved the iterations (21 ->
-    /// 11) and took refinement to 0.62x, but Intel went from 248 right / 16 wrong to 248 / 15 and ACES
-    /// from 76 / 0 to 74 / 2. Held to runs with fewer than 30 % of the points in correspondence it
-    /// changed no answer and saved 7 % of the iterations; under 50 %, ACES lost 2 right answers.
+    /// In traces of the Intel case's refinements, those that reached the cap were wrong hypotheses
+    /// with a third of the points or fewer in correspondence, sliding a centimetre per iteration
+    /// with a cost that no longer falls. Stopping a run once its cost per residual had fallen less
+    /// than 1 % over 3 iterations at the final correspondence distance (2026-12-18, `cif` on the
+    /// whole cases) halved the iterations (a mean of 21 -> 11) and took refinement to 0.62x, but
+    /// Intel went from 248 right / 16 wrong to 248 / 15 and ACES from 76 / 0 to 74 / 2. Held to
+    /// runs with fewer than 30 % of the points in correspondence it changed no answer and saved 7 %
+    /// of the iterations; under 50 %, ACES lost 2 right answers.
     pub max_iterations: usize,
     /// Correspondences farther than this are dropped in the first iteration [m].
     pub initial_max_distance_m: f64,

@@ -81,15 +81,15 @@ pub struct LayeringConfig {
     /// When set, a `localized` answer's pose is polished: a hill climb of the verifier's strict hit
     /// fraction in steps of 0.05 m and 0.5 degrees (then halved once) from the refined pose, taken
     /// when the verifier's strict score rises by at least this (the decision is not retaken). ICP's
-    /// optimum can sit away from the verifier's (clutter pulls it): on case intel query 66 ICP started
-    /// at the truth converges 3.2 degrees off, where the verifier scores 0.656 against 0.772 at the
-    /// truth. The climb counts strict hits only: with the unknown-cell hits in it
+    /// optimum can sit away from the verifier's (clutter pulls it): on case intel query 66 ICP
+    /// started at the truth converges 3.2 degrees off, where the verifier scores 0.656 against
+    /// 0.772 at the truth. The climb counts strict hits only: with the unknown-cell hits in it
     /// (`verify.unknown_hit_distance_m` 0.25, 2026-12-18) query 66 stayed 3.2 degrees off, a wrong
-    /// answer. Default 0.05. Measured 2026-12-15 (`auto`): on the report's queries one wrong answer became
-    /// right (that query) and none moved the other way, and the median / p95 error of the right ones
-    /// went from 0.047 m / 0.44 deg and 0.135 m / 1.35 deg to 0.048 / 0.41 and 0.126 / 1.23; on
-    /// every 5th (566) and every 7th (203) query one wrong answer each became right (a corridor
-    /// query) and nothing else moved; no measurable time. `None` turns it off.
+    /// answer. Default 0.05. Measured 2026-12-15 (`auto`): on the report's queries one wrong answer
+    /// became right (that query) and none moved the other way, and the median / p95 error of the
+    /// right ones went from 0.047 m / 0.44 deg and 0.135 m / 1.35 deg to 0.048 / 0.41 and 0.126 /
+    /// 1.23; on every 5th (566) and every 7th (203) query one wrong answer each became right (a
+    /// corridor query) and nothing else moved; no measurable time. `None` turns it off.
     ///
     /// Climbing on the full score the 4 best distinct candidates of an answer that is not
     /// `localized`, then deciding again (2026-12-15, the whole cases), took ACES from 76.9 / 1.9 % to
@@ -651,13 +651,13 @@ impl MapIndex {
         }
     }
 
-    /// The decision over verified candidates (indices into `candidates`): the verifier's, except that,
-    /// when `layering.agreed_min_margin` is set (it is off by default), a near-tie is `localized` when
-    /// the two paths agree on the best pose and not on the runner-up. Two independent searches
-    /// (keypoint matching and exhaustive correlation) converging after ICP are evidence the scores
-    /// alone lack. In the near-ties (margin < 0.08) of every 5th query of the shared
-    /// buildings where one of best and runner-up was right, only the right one was agreed 16 times and
-    /// only the wrong one 3 times (every 7th query: 11 and 1).
+    /// The decision over verified candidates (indices into `candidates`): the verifier's, except
+    /// that, when `layering.agreed_min_margin` is set (it is off by default), a near-tie is
+    /// `localized` when the two paths agree on the best pose and not on the runner-up. Two
+    /// independent searches (keypoint matching and exhaustive correlation) converging after ICP are
+    /// evidence the scores alone lack. In the near-ties (margin < 0.08) of every 5th query of the
+    /// shared buildings where one of best and runner-up was right, only the right one was agreed 16
+    /// times and only the wrong one 3 times (every 7th query: 11 and 1).
     fn decide(&self, candidates: &[Candidate]) -> Decision {
         let scored: Vec<(Pose2, PoseScore)> = candidates
             .iter()

@@ -55,15 +55,15 @@ use std::time::Instant;
 pub struct TriangleConfig {
     /// Distance between virtual viewpoints on the lattice [m]. Default 0.5 (team measurement).
     pub viewpoint_spacing_m: f64,
-    /// At most this many viewpoints: a map whose lattice holds more is observed from a wider lattice
-    /// (the spacing grows until the count fits), so indexing time stays bounded on large maps. Default
-    /// 6100: above every indoor map of the shared data (the Infinite Corridor has the most, 6035),
-    /// while the 275 x 255 m Freiburg campus (79k viewpoints at 0.5 m, 196 s) gets about 1.75 m. At
-    /// 8000 (until 2026-12-18; campus 7746 viewpoints at 1.55 m) the campus took 24-26 s to index on
-    /// one thread and 28-32 s on slow days, at the 30 s limit: its open space makes a viewpoint cost
-    /// about 3 ms, against 1.5 for the corridor. At 6100, on 60 of its queries (2026-12-18, one thread):
-    /// indexing 19.4 s against 24.0, `auto` 78.3 % right / 3.3 % wrong for both, `cif` 51.7 / 5.0
-    /// against 53.3 / 3.3 (one answer).
+    /// At most this many viewpoints: a map whose lattice holds more is observed from a wider
+    /// lattice (the spacing grows until the count fits), so indexing time stays bounded on large
+    /// maps. Default 6100: above every indoor map of the shared data (the Infinite Corridor has the
+    /// most, 6035), while the 275 x 255 m Freiburg campus (79k viewpoints at 0.5 m, 196 s) gets
+    /// about 1.75 m. At 8000 (until 2026-12-18; campus 7746 viewpoints at 1.55 m) the campus took
+    /// 24-26 s to index on one thread and 28-32 s on slow days, at the 30 s limit: its open space
+    /// makes a viewpoint cost about 3 ms, against 1.5 for the corridor. At 6100, on 60 of its
+    /// queries (2026-12-18, one thread): indexing 19.4 s against 24.0, `auto` 78.3 % right / 3.3 %
+    /// wrong for both, `cif` 51.7 / 5.0 against 53.3 / 3.3 (one answer).
     pub max_viewpoints: usize,
     /// Smallest distance of a viewpoint from the nearest occupied cell [m]; viewpoints sit only on free
     /// cells. Default 0.3 (a robot's laser is never inside a wall).
@@ -478,9 +478,9 @@ pub struct MapFeatures {
     third_cells: Vec<i32>,
     /// [`DirectionCodes`] of the second and third vertices' relative directions, beside the
     /// triangles: a lookup reads these 2 bytes to skip the triangles of a run whose directions
-    /// cannot match (98 % of those inspected on the two cases' queries) instead of each triangle's
-    /// 36 bytes. The same hypotheses, in 0.8-0.9x the time over three alternating runs (the fast
-    /// path 0.92-0.95x; 2026-12-18).
+    /// cannot match (98 % of those inspected over every 3rd scan of the two cases' query logs)
+    /// instead of each triangle's 36 bytes. The same hypotheses, in 0.8-0.9x the time over three
+    /// alternating runs (the fast path 0.92-0.95x; 2026-12-18).
     direction_codes: Vec<[u8; 2]>,
     /// Where each `(cell(s0), cell(s1))` run of `triangles` starts: a dense table over the cells the
     /// triangles use, so a lookup binary-searches only its run instead of the whole list.
