@@ -12,7 +12,7 @@ use crate::keypoints::{KeypointConfig, KeypointDetector};
 use crate::map::OccupancyGrid;
 use crate::resample::{ResampleConfig, Resampler};
 use crate::scan::Scan;
-use crate::triangles::{MapFeatures, TriangleConfig};
+use crate::triangles::{Hypothesis, MapFeatures, TriangleConfig};
 use crate::verify::{Decision, PoseScore, Status, Verifier, VerifyConfig};
 use nalgebra::{Matrix3, Point2};
 use serde::{Deserialize, Serialize};
@@ -25,7 +25,8 @@ pub use diagnose::{Diagnosis, LostAt, NEAR_TRUTH};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LayeringConfig {
-    /// Hypotheses of the fast path refined by ICP and verified, best first.
+    /// Hypotheses of the fast path refined by ICP and verified, best first by support (with the
+    /// `promoted_cif_hypotheses` after them). Default 10.
     ///
     /// Measured and not adopted (2026-12-15):
     /// - Refining 12 more in `auto` before the fallback (on some ACES queries a pose near the
@@ -62,6 +63,37 @@ pub struct LayeringConfig {
     ///   after 8). Of the 12 refined poses only 5-8 % end within 1-10 cm of an earlier one, so
     ///   stopping runs that meet one saves little too.
     pub max_cif_hypotheses: usize,
+    /// Hypotheses below the first `max_cif_hypotheses` (by support) that are refined and verified
+    /// too: those whose unrefined pose puts the most scan endpoints within `prerank_hit_distance_m`
+    /// of an occupied cell ([`Verifier::coarse_hit_fraction`]). 0 promotes none. Default 2 (with
+    /// 10 by support).
+    ///
+    /// Support and descriptor similarity miss poses that geometry shows at once: on the two cases'
+    /// localizable queries (2026-12-18) a hypothesis that ICP takes to the truth ranked within the
+    /// first 12 by support for 249 of the 262 Intel queries that have one among the 50 (84 of 92 on
+    /// ACES), within the first 4 by this coarse share for 253 (86), within its first 12 for 261
+    /// (88). Measured against the 12 by support (`auto` and `cif`, one worker each, right / wrong
+    /// %):
+    /// - these 10 + 2: the report's 422 queries `cif` 78.4 / 3.6 against 73.9 / 4.7, `auto` 86.0 /
+    ///   0.9 against 86.5 / 0.7; every 7th of the five logs and the cases (409) `cif` 73.1 / 4.6
+    ///   against 68.9 / 4.4, `auto` 85.3 / 1.5 both; every 5th (566) `cif` 77.7 / 3.7 against 71.9 /
+    ///   4.1, `auto` 86.4 / 1.2 against 85.7 / 1.2. Same time. Of the 5 right `auto` answers the
+    ///   report's queries lost (3 gained), 3 are ACES queries (44, 47, 202) where a 180-degree
+    ///   twin is now refined: on query 44 it scores 0.597 and the truth, refined, 0.39 (0.59 once
+    ///   polished), a verification weakness the support ranking had hidden.
+    /// - the 12 best by the coarse share alone: `cif` 78.0 / 3.3, `auto` 86.3 / 1.2 on the report's
+    ///   queries.
+    /// - an early stop (the first 4 by support, or those and 2 promoted, then the rest only when
+    ///   the accept tiers do not hold): `auto`'s median 0.66-0.72x and `cif`'s 0.77-0.9x on the
+    ///   report's queries, but `auto` 1-2 more wrong there and 2-3 more on every 7th. The
+    ///   abstentions it turned into answers were right and wrong about equally, at margins of
+    ///   0.2-0.9 either way: the runner-ups that keep the decision honest are often among
+    ///   hypotheses 5-12. Counting the unrefined ones as runner-ups at their coarse share kept the
+    ///   answers but gave back most of the time.
+    pub promoted_cif_hypotheses: usize,
+    /// See `promoted_cif_hypotheses` [m]. Default 0.3: on the two cases' queries it ranked the
+    /// hypotheses better than 0.2 and 0.5 did (0.2 m was as good on ACES, 0.5 m on Intel).
+    pub prerank_hit_distance_m: f64,
     /// Candidates of branch and bound refined and verified.
     pub max_bnb_candidates: usize,
     /// In `auto`, the fast path answers alone when one of these tiers holds for its `localized` best
@@ -108,7 +140,9 @@ pub struct LayeringConfig {
 impl Default for LayeringConfig {
     fn default() -> Self {
         Self {
-            max_cif_hypotheses: 12,
+            max_cif_hypotheses: 10,
+            promoted_cif_hypotheses: 2,
+            prerank_hit_distance_m: 0.3,
             max_bnb_candidates: 8,
             // Of the fast path's own answers in two runs of the report's queries (421 + every 7th,
             // 203), those from scans with 2-3 keypoints were 2 right and 2 wrong (180-degree flips);
@@ -160,6 +194,28 @@ impl Default for LayeringConfig {
             agreed_min_margin: None,
             polish_min_gain: Some(0.05),
         }
+    }
+}
+
+impl LayeringConfig {
+    /// Checks the fields that have a range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let d = self.prerank_hit_distance_m;
+        if !(d.is_finite() && d > 0.0) {
+            return Err(ConfigError {
+                field: "prerank_hit_distance_m",
+                message: format!("must be a positive number of metres, got {d}"),
+            });
+        }
+        if let Some(gain) = self.polish_min_gain {
+            if !(gain.is_finite() && gain >= 0.0) {
+                return Err(ConfigError {
+                    field: "polish_min_gain",
+                    message: format!("must be a finite number >= 0, got {gain}"),
+                });
+            }
+        }
+        Ok(())
     }
 }
 
@@ -375,14 +431,7 @@ struct Candidate {
 impl MapIndex {
     /// Builds everything a query needs from the map, once.
     pub fn build(grid: &OccupancyGrid, config: &LocalizerConfig) -> Result<Self, ConfigError> {
-        if let Some(gain) = config.layering.polish_min_gain {
-            if !(gain.is_finite() && gain >= 0.0) {
-                return Err(ConfigError {
-                    field: "polish_min_gain",
-                    message: format!("must be a finite number >= 0, got {gain}"),
-                });
-            }
-        }
+        config.layering.validate()?;
         let resampler = Resampler::new(config.resample)?;
         let detector = KeypointDetector::new(config.keypoints)?;
         let extractor = CifExtractor::new(config.cif)?;
@@ -433,6 +482,14 @@ impl MapIndex {
         })
     }
 
+    /// The same index answering with other layering settings (a query-time switch that needs no
+    /// rebuild; consumes `self`, so a built index never changes behind a user's back).
+    pub fn with_layering(mut self, layering: LayeringConfig) -> Result<Self, ConfigError> {
+        layering.validate()?;
+        self.layering = layering;
+        Ok(self)
+    }
+
     /// What the index holds and how long it took.
     pub fn stats(&self) -> &IndexStats {
         &self.stats
@@ -463,17 +520,14 @@ impl MapIndex {
             let t = Instant::now();
             let hypotheses = self.features.hypotheses(&descriptors);
             stats.cif_hypotheses = hypotheses.len();
+            let poses = self.refinement_order(scan, &hypotheses);
             stats.hypotheses_ms = elapsed_ms(t);
             let t = Instant::now();
-            let poses = hypotheses
-                .iter()
-                .take(self.layering.max_cif_hypotheses)
-                .map(|h| h.map_from_laser);
             self.refine_and_verify(
                 scan,
                 &points,
                 &scan_features,
-                poses,
+                poses.into_iter(),
                 PathName::Cif,
                 &mut candidates,
             );
@@ -523,6 +577,42 @@ impl MapIndex {
         stats.verified = candidates.len();
         stats.total_ms = elapsed_ms(started);
         self.answer(scan, &candidates, stats)
+    }
+
+    /// The poses of `hypotheses` (support order) the fast path refines: the first
+    /// `max_cif_hypotheses`, then the `promoted_cif_hypotheses` of the others whose unrefined pose
+    /// explains the most endpoints ([`Verifier::coarse_hit_fraction`] at `prerank_hit_distance_m`).
+    fn refinement_order(&self, scan: &Scan, hypotheses: &[Hypothesis]) -> Vec<Pose2> {
+        let l = &self.layering;
+        let by_support = l.max_cif_hypotheses.min(hypotheses.len());
+        let mut poses: Vec<Pose2> = hypotheses[..by_support]
+            .iter()
+            .map(|h| h.map_from_laser)
+            .collect();
+        if l.promoted_cif_hypotheses > 0 && hypotheses.len() > by_support {
+            let endpoints: Vec<Point2<f64>> =
+                scan.endpoints().into_iter().map(|(_, p)| p).collect();
+            let mut coarse: Vec<(f64, &Hypothesis)> = hypotheses[by_support..]
+                .iter()
+                .map(|h| {
+                    let share = self.verifier.coarse_hit_fraction(
+                        &endpoints,
+                        &h.map_from_laser,
+                        l.prerank_hit_distance_m,
+                    );
+                    (share, h)
+                })
+                .collect();
+            // Stable: equal shares keep the support order.
+            coarse.sort_by(|a, b| b.0.total_cmp(&a.0));
+            poses.extend(
+                coarse
+                    .iter()
+                    .take(l.promoted_cif_hypotheses)
+                    .map(|(_, h)| h.map_from_laser),
+            );
+        }
+        poses
     }
 
     fn refine_and_verify(
@@ -797,6 +887,45 @@ mod tests {
             }
         }
         grid
+    }
+
+    #[test]
+    fn layering_settings_out_of_range_are_refused_naming_the_field() {
+        for (layering, field) in [
+            (
+                LayeringConfig {
+                    prerank_hit_distance_m: f64::NAN,
+                    ..LayeringConfig::default()
+                },
+                "prerank_hit_distance_m",
+            ),
+            (
+                LayeringConfig {
+                    polish_min_gain: Some(-0.1),
+                    ..LayeringConfig::default()
+                },
+                "polish_min_gain",
+            ),
+        ] {
+            let config = LocalizerConfig {
+                layering: layering.clone(),
+                ..LocalizerConfig::default()
+            };
+            assert_eq!(MapIndex::build(&room(), &config).unwrap_err().field, field);
+            assert_eq!(index().with_layering(layering).unwrap_err().field, field);
+        }
+        let fewer = LayeringConfig {
+            max_cif_hypotheses: 3,
+            ..LayeringConfig::default()
+        };
+        assert_eq!(
+            index()
+                .with_layering(fewer)
+                .unwrap()
+                .layering
+                .max_cif_hypotheses,
+            3
+        );
     }
 
     fn candidate(x: f64, score: f64, method: PathName) -> Candidate {

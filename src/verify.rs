@@ -318,6 +318,30 @@ impl Verifier {
         }
     }
 
+    /// The share of `endpoints` (laser frame) that `map_from_laser` places within `distance_m` of an
+    /// occupied cell, 0 when the laser may not stand there: a tolerant score of an unrefined pose,
+    /// whose endpoints sit a few centimetres to decimetres off the walls. No sphere tracing, no trig.
+    pub fn coarse_hit_fraction(
+        &self,
+        endpoints: &[Point2<f64>],
+        map_from_laser: &Pose2,
+        distance_m: f64,
+    ) -> f64 {
+        let laser = Point2::from(map_from_laser.translation.vector);
+        if endpoints.is_empty() || !self.laser_may_stand(&laser) {
+            return 0.0;
+        }
+        let hits = endpoints
+            .iter()
+            .filter(|p| {
+                self.distances
+                    .at_point(&(map_from_laser * *p))
+                    .is_some_and(|d| d as f64 <= distance_m)
+            })
+            .count();
+        hits as f64 / endpoints.len() as f64
+    }
+
     /// Whether the laser may stand at `laser` for scoring: in free space and at least
     /// `min_clearance_m` from a wall.
     fn laser_may_stand(&self, laser: &Point2<f64>) -> bool {
@@ -553,6 +577,30 @@ mod tests {
                 .laser_in_free_space
         );
         assert_eq!(verifier.score(&scan, &pose2(0.0, 2.0, 0.0)).score, 0.0);
+    }
+
+    #[test]
+    fn the_coarse_hit_fraction_tolerates_small_offsets_and_falls_with_large_ones() {
+        let grid = room();
+        let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
+        let truth = pose2(6.5, 2.2, 0.3);
+        let scan = simulate(&grid, &truth);
+        let endpoints: Vec<Point2<f64>> = scan.endpoints().into_iter().map(|(_, p)| p).collect();
+        let at = |pose: &Pose2| verifier.coarse_hit_fraction(&endpoints, pose, 0.3);
+        assert!(at(&truth) > 0.99, "{}", at(&truth));
+        // 0.15 m and half a degree off, as an unrefined hypothesis is: still most within 0.3 m,
+        // while the strict hits (0.1 m) have fallen.
+        let near = pose2(6.65, 2.2, 0.3 + 0.5f64.to_radians());
+        assert!(at(&near) > 0.8, "{}", at(&near));
+        let strict = verifier.score_bounds(&scan, &near).1;
+        assert!(strict < at(&near) - 0.1, "{strict} {}", at(&near));
+        // A pose a metre and 20 degrees off explains far fewer.
+        let far = pose2(5.5, 1.5, 0.3 + 20f64.to_radians());
+        assert!(at(&far) < 0.6, "{}", at(&far));
+        // No laser in a wall or outside the grid, and no endpoints, score 0.
+        assert_eq!(at(&pose2(0.0, 2.0, 0.0)), 0.0);
+        assert_eq!(at(&pose2(-5.0, 2.0, 0.0)), 0.0);
+        assert_eq!(verifier.coarse_hit_fraction(&[], &truth, 0.3), 0.0);
     }
 
     #[test]

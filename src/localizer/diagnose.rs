@@ -67,7 +67,8 @@ impl LostAt {
 pub struct Diagnosis {
     /// The stage that lost the right answer.
     pub lost_at: LostAt,
-    /// Rank (0 = first) of the best fast-path hypothesis within [`NEAR_TRUTH`] of the truth;
+    /// Rank (0 = first) in the fast path's refinement order (then the hypotheses it leaves out, by
+    /// support) of the first hypothesis within [`NEAR_TRUTH`] of the truth;
     /// `None` when there is none (or the method was `bnb`).
     pub truth_rank: Option<usize>,
     /// The verifier's score of the truth refined by ICP (0 when ICP found too few
@@ -124,13 +125,20 @@ impl MapIndex {
         }
         let scan = &scan.with_canonical_angles();
         let inputs = self.scan_inputs(scan, method != Method::Bnb);
-        let truth_rank = if method == Method::Bnb {
-            None
+        let (truth_rank, refined_count) = if method == Method::Bnb {
+            (None, 0)
         } else {
-            self.features
-                .hypotheses(&inputs.descriptors)
-                .iter()
-                .position(|h| within(&h.map_from_laser, NEAR_TRUTH))
+            let hypotheses = self.features.hypotheses(&inputs.descriptors);
+            // The refinement order, then the hypotheses it leaves out, by support.
+            let mut order = self.refinement_order(scan, &hypotheses);
+            let refined = order.len();
+            for h in &hypotheses {
+                if !order.contains(&h.map_from_laser) {
+                    order.push(h.map_from_laser);
+                }
+            }
+            let rank = order.iter().position(|p| within(p, NEAR_TRUTH));
+            (rank, refined)
         };
         let refined = self.icp.refine(&inputs.points, &inputs.features, truth);
         let (refined_truth_score, refined_truth_shift) = match &refined {
@@ -150,7 +158,7 @@ impl MapIndex {
                 refined_truth_score,
                 answer.score,
                 truth_rank,
-                self.layering.max_cif_hypotheses,
+                refined_count,
             ),
             truth_rank,
             refined_truth_score,

@@ -7,7 +7,7 @@ use cifloc::eval::{
 };
 use cifloc::geometry::pose2;
 use cifloc::io::{carmen, map_server};
-use cifloc::localizer::{LocalizerConfig, LostAt, MapIndex, Method};
+use cifloc::localizer::{LayeringConfig, LocalizerConfig, LostAt, MapIndex, Method};
 use cifloc::map::{Cell, OccupancyGrid, FREE, OCCUPIED, UNKNOWN};
 use cifloc::verify::Status;
 use cifloc::Scan;
@@ -132,16 +132,16 @@ fn intel_case_queries_stay_right() {
 
 /// The diagnosis names the stage that lost a real query's right answer. ACES case, measured
 /// 2026-12-18 (`auto`): query 97's truth refined by ICP scores 0.74 while its 180-degree twin 33 m
-/// away scores 0.82 (verification); query 204's truth would win (0.67 against 0.45) but its
-/// hypothesis ranks 16th, below the 12 refined (ranked out); query 82's best is right but a
-/// 180-degree twin comes within 0.04 (decision); query 0 is answered right (no diagnosis).
+/// away scores 0.82 (verification); query 82's best is right but a 180-degree twin comes within 0.04
+/// (decision); query 0 is answered right (no diagnosis). Query 204's truth would win (0.67 against
+/// 0.45) but its hypothesis ranks 16th by support: refining the first 12 by support alone loses it
+/// (ranked out), while the default promotes it by its unrefined fit and answers it right.
 #[test]
 fn the_diagnosis_names_the_stage_that_lost_the_answer() {
     let (dir, grid, scans) = case_map_and_scans("aces");
     let references = read_reference_csv(&dir.join("gt.csv")).unwrap();
-    let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
     let tolerance = (CORRECT_TRANSLATION_M, CORRECT_ROTATION_RAD);
-    let diagnose = |query: usize| {
+    let diagnose = |index: &MapIndex, query: usize| {
         let r = references.iter().find(|r| r.index == query).unwrap();
         let answer = index.localize(&scans[query], Method::Auto);
         index.diagnose(
@@ -152,13 +152,24 @@ fn the_diagnosis_names_the_stage_that_lost_the_answer() {
             tolerance,
         )
     };
-    let d97 = diagnose(97).expect("query 97 is not answered right");
+    let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+    let d97 = diagnose(&index, 97).expect("query 97 is not answered right");
     assert_eq!(d97.lost_at, LostAt::Verification, "{d97:?}");
-    let d204 = diagnose(204).expect("query 204 is not answered right");
+    assert_eq!(
+        diagnose(&index, 82).map(|d| d.lost_at),
+        Some(LostAt::Decision)
+    );
+    assert_eq!(diagnose(&index, 0), None);
+    assert_eq!(diagnose(&index, 204), None);
+    let by_support = LayeringConfig {
+        max_cif_hypotheses: 12,
+        promoted_cif_hypotheses: 0,
+        ..LayeringConfig::default()
+    };
+    let index = index.with_layering(by_support).unwrap();
+    let d204 = diagnose(&index, 204).expect("query 204 is answered right by support alone");
     assert_eq!(d204.lost_at, LostAt::RankedOut, "{d204:?}");
     assert!(d204.truth_rank.is_some_and(|r| r >= 12), "{d204:?}");
-    assert_eq!(diagnose(82).map(|d| d.lost_at), Some(LostAt::Decision));
-    assert_eq!(diagnose(0), None);
 }
 
 /// The same scans from a ROS 2 bag and from a CARMEN log get the same answers: the CARMEN reader
