@@ -180,8 +180,8 @@ fn stages(c: &mut Criterion) {
     });
     group.finish();
 
-    // One refinement per scan that has a hypothesis; the fast path runs up to
-    // `max_cif_hypotheses` (12) of them per query.
+    // One refinement per scan that has a hypothesis; the fast path runs up to 12 of them per
+    // query (`max_cif_hypotheses` and `promoted_cif_hypotheses`).
     let problems = icp_problems(&map, &all);
     let mut group = c.benchmark_group("icp_refine");
     group.throughput(Throughput::Elements(problems.len() as u64));
