@@ -83,6 +83,10 @@ pub struct LayeringConfig {
     ///   polished), a verification weakness the support ranking had hidden.
     /// - the 12 best by the coarse share alone: `cif` 78.0 / 3.3, `auto` 86.3 / 1.2 on the report's
     ///   queries.
+    /// - fewer refined, on the whole cases (right / wrong answers against 258 / 11 on Intel and
+    ///   81 / 3 on ACES for `cif`, 280 / 3 and 87 / 1 for `auto`): 8 + 2 `cif` 257 / 15 and 80 / 5,
+    ///   6 + 2 258 / 13 and 80 / 6, 6 + 4 256 / 11 and 80 / 5; `auto` the same but 279 / 3 at 6 + 4.
+    ///   Fewer refined means fewer runner-ups, and more confident wrong answers.
     /// - an early stop (the first 4 by support, or those and 2 promoted, then the rest only when
     ///   the accept tiers do not hold): `auto`'s median 0.66-0.72x and `cif`'s 0.77-0.9x on the
     ///   report's queries, but `auto` 1-2 more wrong there and 2-3 more on every 7th. The

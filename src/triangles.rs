@@ -105,7 +105,11 @@ pub struct TriangleConfig {
     /// they spent 20-350 ms proposing. 16 against 40: the same outcome for every one of the report's
     /// 422 queries and of every 7th (203), in `auto` and in the fast path alone. At 14 the same in
     /// `auto`, but the fast path alone lost 4 right answers there and a right answer of the shipped
-    /// sample (query 17); at 12 `auto` lost one, at 10 one lost and one gained.
+    /// sample (query 17); at 12 `auto` lost one, at 10 one lost and one gained. Pairs from only the
+    /// nearest 10 (8) of the 16, triangles from all (2026-12-18, the whole cases): the hypotheses in
+    /// 0.6-0.75x (0.55-0.6x) the time in a run beside another job, but `cif` Intel 254 right / 12
+    /// wrong (252 / 11) and ACES 80 / 3 (78 / 4) against 258 / 11 and 81 / 3, `auto` Intel 279 / 4
+    /// (280 / 3) and ACES 86 / 1 against 280 / 3 and 87 / 1.
     pub max_scan_keypoints: usize,
     /// Whether matched triangles propose hypotheses. Default true.
     pub use_triangles: bool,
