@@ -138,6 +138,12 @@ pub struct LayeringConfig {
     /// case and 0.025 on ACES. Deciding on the mean score over the pose and its six such
     /// neighbours (or at 5 cm / 0.5 degrees) changed 3 (4) outcomes of the whole cases: one right
     /// answer more, two (three) fewer, no wrong one. The noise is not what loses ACES.
+    ///
+    /// Climbing the runner-up of a `localized` answer the same way and withdrawing the answer when
+    /// the climbed runner-up comes within the margin of the polished best (2026-12-18, a check that
+    /// can only abstain; with the promoted hypotheses): the report's queries `auto` 85.1 / 0.5 %
+    /// against 86.0 / 0.9 (4 right answers withdrawn and 2 wrong ones, ACES queries 44 and 143),
+    /// every 5th query 85.2 / 1.2 against 86.4 / 1.2 (7 right answers withdrawn, no wrong one).
     pub polish_min_gain: Option<f64>,
 }
 
