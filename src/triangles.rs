@@ -126,6 +126,25 @@ pub struct TriangleConfig {
     /// `auto` went from 279 right / 3 wrong (Intel) and 87 / 0 (ACES) to 279 / 4 and 87 / 1 (279 / 3
     /// and 86 / 2), `cif` on ACES from 0 to 4 wrong: the low-scored matches carry support too.
     pub min_pair_score: f64,
+    /// A proposal scoring below this (the mean histogram intersection of its descriptor pairs) adds
+    /// its vote and support to the first cluster within the tolerances that a better proposal
+    /// founded, and founds none: low-scored matches carry support (see `min_pair_score`), but a pose
+    /// that only they propose is seldom the truth, and the thousands of single-proposal clusters
+    /// they found are most of the clustering's time. Default 0.6; 0 lets every proposal found one.
+    ///
+    /// Measured 2026-12-18 against 0 (one thread; right / wrong %, or answers on the whole cases):
+    /// - the hypotheses alone on the cases' queries: 1.64 -> 1.29 ms per scan (Intel) and 4.14 ->
+    ///   2.96 ms (ACES); clusters 3624 -> 441 and 8833 -> 1288 per scan; the clustering 0.70 ->
+    ///   0.31 ms and 1.84 -> 0.84 ms. The fast path's median over three alternating runs of the
+    ///   cases' queries (a busy machine): 0.82x (Intel), 0.78x (ACES).
+    /// - the report's 422 queries: `auto` 86.0 / 0.9 -> 86.3 / 0.9, `cif` 78.4 / 3.6 -> 78.2 / 3.3;
+    ///   every 7th (409) `auto` 85.3 / 1.5 -> 85.8 / 1.7, `cif` 73.1 / 4.6 -> 74.8 / 4.2; every 5th
+    ///   (566) `auto` 86.4 / 1.2 both, `cif` 77.7 / 3.7 -> 78.1 / 4.4; the whole cases `auto` 280 / 3
+    ///   -> 281 / 3 (Intel) and 87 / 1 -> 88 / 1 (ACES), `cif` 258 / 11 both and 81 / 3 -> 82 / 3.
+    ///   The fast path's outcomes move both ways (on every 5th about 30 of them).
+    /// - 0.5: every 5th `cif` 77.6 / 4.2, `auto` unchanged. 0.7: the whole cases `cif` 253 / 14 and
+    ///   80 / 6, `auto` 278 / 4 and 87 / 1: too few founders.
+    pub min_founding_score: f64,
     /// Hypotheses closer than this in translation [m] (and `cluster_angle_rad` in heading) are one.
     /// Default 0.3.
     pub cluster_distance_m: f64,
@@ -154,6 +173,7 @@ impl Default for TriangleConfig {
             use_triangles: true,
             use_pairs: true,
             min_pair_score: 0.0,
+            min_founding_score: 0.6,
             cluster_distance_m: 0.3,
             cluster_angle_rad: 3f64.to_radians(),
             max_hypotheses: 50,
@@ -221,6 +241,9 @@ impl TriangleConfig {
         }
         if !(0.0..=1.0).contains(&self.min_pair_score) {
             return err("min_pair_score", "must be in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.min_founding_score) {
+            return err("min_founding_score", "must be in [0, 1]");
         }
         if !(self.cluster_distance_m.is_finite() && self.cluster_distance_m >= 0.0) {
             return err(
@@ -1129,8 +1152,9 @@ struct Proposal {
     correspondences: [(usize, usize); 3],
 }
 
-/// Greedy clustering: best proposals first, each joins the first earlier cluster within the tolerances.
-/// Returns the best `max` clusters, ranked, and how many there were.
+/// Greedy clustering: best proposals first, each joins the first earlier cluster within the tolerances
+/// (or founds one, if it scores at least `min_founding_score`). Returns the best `max` clusters,
+/// ranked, and how many there were.
 ///
 /// On the ACES case's queries (2026-12-18) this is about a third of the hypothesis time (12 thousand
 /// proposals per scan; the sort about a quarter of it), spent mostly in memory reads of proposals,
@@ -1146,9 +1170,13 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
         let bits = x.to_bits() as i64;
         bits ^ (((bits >> 63) as u64) >> 1) as i64
     };
+    // Proposals below `min_founding_score` join clusters but found none: they are left out of the
+    // sort and appended after the sorted ones.
+    let founding = c.min_founding_score;
     let mut keys: Vec<(i64, i64, i64, u32)> = proposals
         .iter()
         .enumerate()
+        .filter(|(_, p)| p.score >= founding)
         .map(|(i, p)| {
             let t = p.map_from_laser.translation.vector;
             (
@@ -1166,7 +1194,12 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
                 .cmp(&proposals[b.3 as usize].correspondences)
         })
     });
-    let proposals: Vec<Proposal> = keys.iter().map(|k| proposals[k.3 as usize]).collect();
+    let founders = keys.len();
+    let proposals: Vec<Proposal> = keys
+        .iter()
+        .map(|k| proposals[k.3 as usize])
+        .chain(proposals.iter().copied().filter(|p| p.score < founding))
+        .collect();
     let cell = c.cluster_distance_m.max(1e-3);
     let key = |t: &Vector2<f64>| (floor_i64(t.x / cell), floor_i64(t.y / cell));
     /// A cluster while proposals are assigned: its first (best) proposal and the tallies.
@@ -1221,6 +1254,7 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
                 tallies[h].votes += 1;
                 tallies[h].support += p.score;
             }
+            None if i >= founders => {}
             None => {
                 let new = tallies.len() as u32;
                 match grid.entry((kx, ky)) {
