@@ -1156,9 +1156,9 @@ struct Proposal {
 /// (or founds one, if it scores at least `min_founding_score`). Returns the best `max` clusters,
 /// ranked, and how many there were.
 ///
-/// On the ACES case's queries (2026-12-18) this is about a third of the hypothesis time (12 thousand
-/// proposals per scan; the sort about a quarter of it), spent mostly in memory reads of proposals,
-/// cells and clusters. A dense array of cells over the proposals' extent instead of the hash map,
+/// On the ACES case's queries (2026-12-18, before `min_founding_score`) this was about a third of
+/// the hypothesis time (12 thousand proposals per scan; the sort about a quarter of it), spent
+/// mostly in memory reads of proposals, cells and clusters; with founders from 0.6 up, 0.45x that. A dense array of cells over the proposals' extent instead of the hash map,
 /// with the loop reading the proposals in sorted order instead of gathering them first, gave the
 /// same hypotheses at 1.0-1.05x the hypothesis time over three alternating runs.
 fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hypothesis>, usize) {
@@ -1213,12 +1213,12 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
         next: u32,
     }
     const NONE: u32 = u32::MAX;
-    // Most proposals start a cluster of their own (10-20k per scan), nine look-ups each: a
-    // multiplicative hash of the cell, not SipHash, and each cell's clusters chained through the
-    // tallies (first, last) instead of a vector per cell.
+    // Every proposal looks up nine cells (5-12k per scan), and most founders start a cluster of
+    // their own: a multiplicative hash of the cell, not SipHash, and each cell's clusters chained
+    // through the tallies (first, last) instead of a vector per cell.
     let mut grid: HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>> =
-        HashMap::with_capacity_and_hasher(proposals.len(), Default::default());
-    let mut tallies: Vec<Tally> = Vec::with_capacity(proposals.len());
+        HashMap::with_capacity_and_hasher(founders, Default::default());
+    let mut tallies: Vec<Tally> = Vec::with_capacity(founders);
     let max_distance_sq = c.cluster_distance_m * c.cluster_distance_m;
     // Headings within the tolerance have a rotation between them whose cosine is at least the
     // tolerance's: a dot product instead of an `atan2` per proposal.
