@@ -381,7 +381,7 @@ pub struct LocalizeStats {
     pub fallback_ran: bool,
     /// Resampling, keypoints and descriptors [ms].
     pub features_ms: f64,
-    /// Hypothesis generation [ms].
+    /// Hypothesis generation, and the coarse fit that picks the promoted ones [ms].
     pub hypotheses_ms: f64,
     /// ICP and verification of all candidates [ms].
     pub refine_ms: f64,
