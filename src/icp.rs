@@ -87,6 +87,12 @@ pub struct IcpConfig {
     /// wrong instead of 85.3 / 1.4, on every 7th (203) 86.2 / 1.5 instead of 86.7 / 2.0, on every
     /// 5th (566) 84.6 / 2.7 instead of 84.6 / 1.9 (freiburg-079: 10 wrong instead of 6); 0.12 m and
     /// 0.2 m did no better on the report's queries (84.6 / 1.4, 85.8 / 1.9).
+    ///
+    /// Nor did coarse-to-fine (2026-12-18): every 3rd point until an update is under 1e-3, then at
+    /// most 3 iterations on all points. Refinement took 0.6x the time on the cases' queries, but on
+    /// the report's 422 `auto` went from 86.3 % right / 0.9 % wrong to 85.3 / 1.2 (`cif` 78.2 / 3.3
+    /// -> 78.2 / 3.1). Run to convergence on all points, the fine stage took 16 more iterations
+    /// after 17 coarse ones (21 in all without it): the subsample's optimum is not the full set's.
     pub scan_voxel_m: f64,
 }
 
@@ -292,6 +298,11 @@ impl IcpMap {
     /// The settings.
     pub fn config(&self) -> &IcpConfig {
         &self.config
+    }
+
+    /// The unit normal of each map point where its neighbours form a line.
+    pub fn normals(&self) -> &[Option<Vector2<f64>>] {
+        &self.normals
     }
 
     /// Number of map points indexed.

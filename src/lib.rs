@@ -17,8 +17,9 @@
 //! [`io`] is the only module that touches files; [`geometry`], [`scan`] and [`map`] hold the types the
 //! stages pass; [`build_map`] ray-casts a corrected log into a grid. The pipeline, one stage a module:
 //! [`resample`] (scan -> polylines) -> [`keypoints`] -> [`cif`] (descriptors) -> [`triangles`] (map
-//! keypoints from virtual scans, triangle and pair matching -> hypotheses) -> [`icp`] (weighted
-//! refinement) -> [`verify`] (scores and the decision); [`bnb`] is the exhaustive fallback producing
+//! keypoints from virtual scans, triangle and pair matching -> hypotheses, from the matches whose
+//! heading [`heading_prior`] allows) -> [`icp`] (weighted refinement) -> [`verify`] (scores and the
+//! decision); [`bnb`] is the exhaustive fallback producing
 //! candidates for the same ICP and verification; [`localizer`] builds the map side once
 //! ([`localizer::MapIndex::build`]) and layers the paths per scan; [`eval`] scores answers as
 //! `../shared/EVAL.md` says. [`mcl`] is the Monte Carlo Localization baseline the paper's claim is
@@ -33,6 +34,7 @@ pub mod cif;
 pub mod error;
 pub mod eval;
 pub mod geometry;
+pub mod heading_prior;
 pub mod icp;
 pub mod io;
 pub mod keypoints;

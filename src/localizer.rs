@@ -7,6 +7,7 @@ use crate::bnb::{BnbConfig, BnbMatcher};
 use crate::cif::{CifConfig, CifExtractor, Descriptor};
 use crate::error::ConfigError;
 use crate::geometry::{heading, pose2, Pose2};
+use crate::heading_prior::{HeadingMask, HeadingPriorConfig, WallDirections};
 use crate::icp::{Feature, IcpConfig, IcpMap};
 use crate::keypoints::{KeypointConfig, KeypointDetector};
 use crate::map::OccupancyGrid;
@@ -255,6 +256,8 @@ pub struct LocalizerConfig {
     pub cif: CifConfig,
     /// Stage 4: map keypoints, triangle and pair matching.
     pub triangles: TriangleConfig,
+    /// Stage 4: the headings the scan's wall directions allow its matches.
+    pub heading_prior: HeadingPriorConfig,
     /// Stage 5: weighted ICP.
     pub icp: IcpConfig,
     /// Verification and the decision.
@@ -337,6 +340,7 @@ pub struct MapIndex {
     detector: KeypointDetector,
     extractor: CifExtractor,
     features: MapFeatures,
+    walls: WallDirections,
     icp: IcpMap,
     verifier: Verifier,
     bnb: BnbMatcher,
@@ -425,6 +429,7 @@ struct ScanInputs {
     points: Vec<Point2<f64>>,
     descriptors: Vec<Descriptor>,
     features: Vec<Feature>,
+    headings: HeadingMask,
 }
 
 #[derive(Debug, Clone)]
@@ -464,6 +469,7 @@ impl MapIndex {
         let points = grid.occupied_points();
         let map_points = points.len();
         let icp = IcpMap::new(points, map_features, config.icp.clone())?;
+        let walls = WallDirections::from_normals(icp.normals(), config.heading_prior.clone())?;
         let icp_ms = elapsed_ms(t);
         let t = Instant::now();
         let bnb = BnbMatcher::new(grid, &config.bnb)?;
@@ -484,6 +490,7 @@ impl MapIndex {
             detector,
             extractor,
             features,
+            walls,
             icp,
             verifier,
             bnb,
@@ -522,13 +529,14 @@ impl MapIndex {
             points,
             descriptors,
             features: scan_features,
+            headings,
         } = self.scan_inputs(scan, method != Method::Bnb);
         let mut candidates = Vec::new();
         if method != Method::Bnb {
             stats.keypoints = descriptors.len();
             stats.features_ms = elapsed_ms(t);
             let t = Instant::now();
-            let hypotheses = self.features.hypotheses(&descriptors);
+            let hypotheses = self.features.hypotheses_within(&descriptors, &headings).0;
             stats.cif_hypotheses = hypotheses.len();
             let poses = self.refinement_order(scan, &hypotheses);
             stats.hypotheses_ms = elapsed_ms(t);
@@ -672,8 +680,10 @@ impl MapIndex {
                 points,
                 descriptors: Vec::new(),
                 features: Vec::new(),
+                headings: HeadingMask::all(),
             };
         }
+        let headings = self.walls.mask(&polylines);
         let keypoints = self.detector.detect(&polylines);
         let descriptors = self.extractor.describe(&polylines, &keypoints);
         let features = descriptors
@@ -687,6 +697,7 @@ impl MapIndex {
             points,
             descriptors,
             features,
+            headings,
         }
     }
 

@@ -36,6 +36,7 @@ use crate::error::ConfigError;
 use crate::geometry::{
     angle_distance, fit_rigid_pair, fit_rigid_weighted, floor_i64, wrap_angle, Pose2,
 };
+use crate::heading_prior::HeadingMask;
 use crate::keypoints::{KeypointDetector, KeypointKind};
 use crate::map::{CellState, DistanceField, OccupancyGrid};
 use crate::resample::Resampler;
@@ -292,6 +293,8 @@ struct MapPair {
     distance_m: f32,
     ends: [u32; 2],
     relative_rad: [f32; 2],
+    /// Direction of `a -> b` in the map [rad]: a match's heading is this minus the scan pair's.
+    base_rad: f32,
 }
 
 /// The pairs bucketed by distance and by both relative directions: a scan pair looks up only the
@@ -459,8 +462,10 @@ pub struct HypothesisStats {
     pub scan_pairs: usize,
     /// Map entries inspected in the tolerance windows.
     pub lookups: usize,
-    /// Matches that passed sides and directions (each gives one proposal).
+    /// Matches that passed sides, directions and the heading prior (each gives one proposal).
     pub candidates: usize,
+    /// Matches that passed sides and directions but whose heading the prior rules out.
+    pub turned_away: usize,
     /// Clusters of proposals.
     pub clusters: usize,
     /// Hypotheses returned.
@@ -660,7 +665,7 @@ impl MapFeatures {
         let pairs: Vec<MapPair> = pair_ids
             .iter()
             .map(|&(a, b)| {
-                let (d, ra, rb) = pair_invariants(
+                let (d, ra, rb, base) = pair_invariants(
                     &points[a as usize],
                     dirs[a as usize],
                     &points[b as usize],
@@ -670,6 +675,7 @@ impl MapFeatures {
                     distance_m: d as f32,
                     ends: [a, b],
                     relative_rad: [ra as f32, rb as f32],
+                    base_rad: base as f32,
                 }
             })
             .collect();
@@ -777,6 +783,16 @@ impl MapFeatures {
         &self,
         scan_descriptors: &[Descriptor],
     ) -> (Vec<Hypothesis>, HypothesisStats) {
+        self.hypotheses_within(scan_descriptors, &HeadingMask::all())
+    }
+
+    /// [`MapFeatures::hypotheses_with_stats`] from the matches whose heading `headings` allows
+    /// (see [`crate::heading_prior`]).
+    pub fn hypotheses_within(
+        &self,
+        scan_descriptors: &[Descriptor],
+        headings: &HeadingMask,
+    ) -> (Vec<Hypothesis>, HypothesisStats) {
         let start = Instant::now();
         let c = &self.config;
         let mut stats = HypothesisStats::default();
@@ -832,9 +848,9 @@ impl MapFeatures {
                         };
                         stats.scan_triangles += 1;
                         self.match_triangle(
-                            scan_descriptors,
                             &ids,
                             &canon,
+                            headings,
                             &mut similarity,
                             &mut proposals,
                             &mut stats,
@@ -855,13 +871,19 @@ impl MapFeatures {
                     stats.scan_pairs += 1;
                     // The map pair is stored one way round; both orders of the scan pair are tried.
                     for (s, t) in [(a, b), (b, a)] {
-                        let (_, rs, rt) = pair_invariants(&point(s), dir(s), &point(t), dir(t));
+                        let (_, rs, rt, scan_base) =
+                            pair_invariants(&point(s), dir(s), &point(t), dir(t));
                         self.pairs.near(d, [rs, rt], tol, dtol, |pair| {
                             stats.lookups += 1;
                             if (pair.distance_m as f64 - d).abs() > tol
                                 || angle_distance(rs, pair.relative_rad[0] as f64) > dtol
                                 || angle_distance(rt, pair.relative_rad[1] as f64) > dtol
                             {
+                                return;
+                            }
+                            // The heading the match would give, before its descriptors are read.
+                            if !headings.allows(pair.base_rad as f64 - scan_base) {
+                                stats.turned_away += 1;
                                 return;
                             }
                             let m = pair.ends.map(|e| e as usize);
@@ -902,19 +924,20 @@ impl MapFeatures {
         (hypotheses, stats)
     }
 
-    /// Looks one scan triangle up in the index and appends the proposals of the matches.
+    /// Looks one scan triangle up in the index and appends the proposals of the matches (the scan's
+    /// descriptors are those `similarity` scores).
     fn match_triangle(
         &self,
-        scan: &[Descriptor],
         ids: &[usize; 3],
         canon: &Canonical,
+        headings: &HeadingMask,
         similarity: &mut SimilarityMemo,
         proposals: &mut Vec<Proposal>,
         stats: &mut HypothesisStats,
     ) {
         let c = &self.config;
         let tol = c.side_tolerance_m;
-        let dirs = ids.map(|i| scan[i].keypoint.direction_rad);
+        let dirs = ids.map(|i| similarity.scan[i].keypoint.direction_rad);
         // Which side is shortest can differ between scan and map when two sides are within tolerance:
         // every cyclic rotation whose first side could be the shortest is looked up.
         let shortest = canon.sides_m[0];
@@ -974,6 +997,10 @@ impl MapFeatures {
                     else {
                         continue;
                     };
+                    if !headings.allows(map_from_laser.rotation.angle()) {
+                        stats.turned_away += 1;
+                        continue;
+                    }
                     stats.candidates += 1;
                     // Sec. 3.3: the triangle's score is the histogram intersection of its three
                     // descriptor pairs (mean, so triangles and pairs share one scale).
@@ -1385,11 +1412,22 @@ fn triangle_relative(canon: &Canonical, dirs: &[f64; 3]) -> [f64; 3] {
     })
 }
 
-/// Distance of a pair and both directions relative to the segment `a -> b` [m, rad].
-fn pair_invariants(a: &Point2<f64>, dir_a: f64, b: &Point2<f64>, dir_b: f64) -> (f64, f64, f64) {
+/// Distance of a pair, both directions relative to the segment `a -> b`, and the segment's
+/// direction [m, rad].
+fn pair_invariants(
+    a: &Point2<f64>,
+    dir_a: f64,
+    b: &Point2<f64>,
+    dir_b: f64,
+) -> (f64, f64, f64, f64) {
     let e = b - a;
     let base = e.y.atan2(e.x);
-    (e.norm(), wrap_angle(dir_a - base), wrap_angle(dir_b - base))
+    (
+        e.norm(),
+        wrap_angle(dir_a - base),
+        wrap_angle(dir_b - base),
+        base,
+    )
 }
 
 fn quantise(x: f64, cell: f64) -> i32 {
@@ -1699,6 +1737,7 @@ mod tests {
                     wrap_angle(rng.random_range(-PI..=PI)) as f32,
                     wrap_angle(rng.random_range(-PI..=PI)) as f32,
                 ],
+                base_rad: 0.0,
             })
             .collect();
         let index = PairIndex::new(pairs.clone(), tol, dtol);
@@ -1765,7 +1804,7 @@ mod tests {
             let c = quantise(stored, tol);
             assert!(quantise(query - tol, tol) <= c && c <= quantise(query + tol, tol));
         }
-        let (d, ra, rb) = pair_invariants(&pt(0.0, 0.0), 0.5, &pt(0.0, 2.0), -1.0);
+        let (d, ra, rb, _) = pair_invariants(&pt(0.0, 0.0), 0.5, &pt(0.0, 2.0), -1.0);
         assert!((d - 2.0).abs() < 1e-12);
         assert!((ra - (0.5 - PI / 2.0)).abs() < 1e-12 && (rb - (-1.0 - PI / 2.0)).abs() < 1e-12);
     }

@@ -128,7 +128,10 @@ impl MapIndex {
         let (truth_rank, refined_count) = if method == Method::Bnb {
             (None, 0)
         } else {
-            let hypotheses = self.features.hypotheses(&inputs.descriptors);
+            let hypotheses = self
+                .features
+                .hypotheses_within(&inputs.descriptors, &inputs.headings)
+                .0;
             // The refinement order, then the hypotheses it leaves out, by support.
             let mut order = self.refinement_order(scan, &hypotheses);
             let refined = order.len();

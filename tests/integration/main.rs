@@ -8,6 +8,7 @@ mod cif;
 mod cli;
 mod common;
 mod eval;
+mod heading_prior;
 mod localizer;
 mod map_server;
 mod mcl;
