@@ -305,6 +305,14 @@ impl IcpMap {
         &self.normals
     }
 
+    /// The distance [m] from `q` (map frame) to the nearest map keypoint, `None` when none lies
+    /// within `feature_radius_m`.
+    pub fn nearest_feature_distance(&self, q: &Point2<f64>) -> Option<f64> {
+        let grid = self.feature_grid.as_ref()?;
+        let i = grid.nearest_within(q, &self.features)?;
+        Some((self.features[i].position - q).norm())
+    }
+
     /// Number of map points indexed.
     pub fn len(&self) -> usize {
         self.points.len()

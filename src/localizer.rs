@@ -146,6 +146,24 @@ pub struct LayeringConfig {
     /// against 86.0 / 0.9 (4 right answers withdrawn and 2 wrong ones, ACES queries 44 and 143),
     /// every 5th query 85.2 / 1.2 against 86.4 / 1.2 (7 right answers withdrawn, no wrong one).
     pub polish_min_gain: Option<f64>,
+    /// A best pose that puts fewer than this share of the scan's keypoints within
+    /// `keypoint_agreement_radius_m` of a map keypoint is not `localized` (`not_found`, its pose
+    /// kept as `best_candidate`), for scans with at least `keypoint_agreement_min_keypoints`. The
+    /// map keypoints come from virtual scans through the same detector, so the right pose puts the
+    /// scan's corners on the map's; a wrong place that explains the walls leaves them off. 0 turns
+    /// the check off. Default 0.5.
+    ///
+    /// Measured 2026-12-18 on `auto`'s `localized` answers to the whole cases' localizable queries
+    /// (`kp_probe`): of 368 right answers 365 put at least 60 % of their keypoints on map
+    /// keypoints, 2 between 50 and 60 %, 1 at 47 % (Intel 236, 15 keypoints); of the 5 wrong
+    /// ones, the two with more than 4 keypoints at 36 % (Intel 387, 11 keypoints, a place 15 m off
+    /// scoring 0.63) and 43 % (ACES 44, 7 keypoints, the 180-degree twin 39 m away), the three
+    /// with 2-4 keypoints at 100 %.
+    pub min_keypoint_agreement: f64,
+    /// See `min_keypoint_agreement` [m]. Default 0.3 (map keypoints are merged within 0.2 m).
+    pub keypoint_agreement_radius_m: f64,
+    /// See `min_keypoint_agreement`: fewer keypoints are too few to count. Default 5.
+    pub keypoint_agreement_min_keypoints: usize,
 }
 
 impl Default for LayeringConfig {
@@ -204,6 +222,9 @@ impl Default for LayeringConfig {
             // 180-degree twins let through).
             agreed_min_margin: None,
             polish_min_gain: Some(0.05),
+            min_keypoint_agreement: 0.5,
+            keypoint_agreement_radius_m: 0.3,
+            keypoint_agreement_min_keypoints: 5,
         }
     }
 }
@@ -216,6 +237,20 @@ impl LayeringConfig {
             return Err(ConfigError {
                 field: "prerank_hit_distance_m",
                 message: format!("must be a positive number of metres, got {d}"),
+            });
+        }
+        let share = self.min_keypoint_agreement;
+        if !(share.is_finite() && (0.0..=1.0).contains(&share)) {
+            return Err(ConfigError {
+                field: "min_keypoint_agreement",
+                message: format!("must lie in [0, 1], got {share}"),
+            });
+        }
+        let r = self.keypoint_agreement_radius_m;
+        if !(r.is_finite() && r > 0.0) {
+            return Err(ConfigError {
+                field: "keypoint_agreement_radius_m",
+                message: format!("must be a positive number of metres, got {r}"),
             });
         }
         if let Some(gain) = self.polish_min_gain {
@@ -522,7 +557,7 @@ impl MapIndex {
         };
         if stats.valid_beams < self.layering.min_valid_beams {
             stats.total_ms = elapsed_ms(started);
-            return self.answer(scan, &[], stats);
+            return self.answer(scan, &[], &[], stats);
         }
         let t = Instant::now();
         let ScanInputs {
@@ -551,10 +586,14 @@ impl MapIndex {
             );
             stats.refine_ms += elapsed_ms(t);
             self.settle(scan, &mut candidates);
-            if method == Method::Cif || self.confident(&candidates, stats.keypoints) {
+            let confident = self.confident(&candidates, stats.keypoints)
+                && self.decide_strictly(&candidates).best.is_some_and(|i| {
+                    self.keypoints_agree(&scan_features, &candidates[i].map_from_laser)
+                });
+            if method == Method::Cif || confident {
                 stats.verified = candidates.len();
                 stats.total_ms = elapsed_ms(started);
-                return self.answer(scan, &candidates, stats);
+                return self.answer(scan, &scan_features, &candidates, stats);
             }
         } else {
             stats.features_ms = elapsed_ms(t);
@@ -594,7 +633,7 @@ impl MapIndex {
         stats.refine_ms += elapsed_ms(t);
         stats.verified = candidates.len();
         stats.total_ms = elapsed_ms(started);
-        self.answer(scan, &candidates, stats)
+        self.answer(scan, &scan_features, &candidates, stats)
     }
 
     /// The poses of `hypotheses` (support order) the fast path refines: the first
@@ -841,8 +880,39 @@ impl MapIndex {
             })
     }
 
-    fn answer(&self, scan: &Scan, candidates: &[Candidate], stats: LocalizeStats) -> Localization {
-        let decision = self.decide(candidates);
+    /// Whether `map_from_laser` puts enough of the scan's keypoints on map keypoints (see
+    /// `LayeringConfig::min_keypoint_agreement`); true for scans with too few keypoints to tell.
+    fn keypoints_agree(&self, scan_features: &[Feature], map_from_laser: &Pose2) -> bool {
+        let l = &self.layering;
+        if l.min_keypoint_agreement <= 0.0
+            || scan_features.len() < l.keypoint_agreement_min_keypoints.max(1)
+        {
+            return true;
+        }
+        let near = scan_features
+            .iter()
+            .filter(|f| {
+                self.icp
+                    .nearest_feature_distance(&(map_from_laser * f.position))
+                    .is_some_and(|d| d < l.keypoint_agreement_radius_m)
+            })
+            .count();
+        near as f64 >= l.min_keypoint_agreement * scan_features.len() as f64
+    }
+
+    fn answer(
+        &self,
+        scan: &Scan,
+        scan_features: &[Feature],
+        candidates: &[Candidate],
+        stats: LocalizeStats,
+    ) -> Localization {
+        let mut decision = self.decide(candidates);
+        if let (Status::Localized, Some(best)) = (decision.status, decision.best) {
+            if !self.keypoints_agree(scan_features, &candidates[best].map_from_laser) {
+                decision.status = Status::NotFound;
+            }
+        }
         let polished = match (
             decision.status,
             decision.best,
@@ -926,6 +996,20 @@ mod tests {
                     ..LayeringConfig::default()
                 },
                 "polish_min_gain",
+            ),
+            (
+                LayeringConfig {
+                    min_keypoint_agreement: 1.5,
+                    ..LayeringConfig::default()
+                },
+                "min_keypoint_agreement",
+            ),
+            (
+                LayeringConfig {
+                    keypoint_agreement_radius_m: 0.0,
+                    ..LayeringConfig::default()
+                },
+                "keypoint_agreement_radius_m",
             ),
         ] {
             let config = LocalizerConfig {
@@ -1137,11 +1221,11 @@ mod tests {
             range_max_m: 10.0,
             ranges_m: vec![],
         };
-        let answer = index.answer(&no_beams, &agreed_best, LocalizeStats::default());
+        let answer = index.answer(&no_beams, &[], &agreed_best, LocalizeStats::default());
         assert!(answer.paths_agree);
         assert!(
             !index
-                .answer(&no_beams, &clear, LocalizeStats::default())
+                .answer(&no_beams, &[], &clear, LocalizeStats::default())
                 .paths_agree
         );
     }

@@ -172,6 +172,34 @@ fn the_diagnosis_names_the_stage_that_lost_the_answer() {
     assert!(d204.truth_rank.is_some_and(|r| r >= 12), "{d204:?}");
 }
 
+/// A place that explains a scan's walls but not its corners is not answered. Intel case query 387
+/// (11 keypoints): neither path proposes the truth, and a place 15 m away scores 0.63 with a
+/// margin of 0.36 but puts only 4 of the scan's keypoints on map keypoints (measured 2026-12-18).
+/// With the check off it is a confident wrong answer.
+#[test]
+fn a_best_pose_whose_keypoints_miss_the_maps_is_not_localized() {
+    let (dir, grid, scans) = case_map_and_scans("intel");
+    let truth = read_reference_csv(&dir.join("gt.csv"))
+        .unwrap()
+        .into_iter()
+        .find(|r| r.index == 387)
+        .unwrap()
+        .map_from_laser;
+    let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+    let checked = index.localize(&scans[387], Method::Auto);
+    assert_ne!(checked.status, Status::Localized, "{checked:?}");
+    let unchecked = index
+        .with_layering(LayeringConfig {
+            min_keypoint_agreement: 0.0,
+            ..LayeringConfig::default()
+        })
+        .unwrap()
+        .localize(&scans[387], Method::Auto);
+    assert_eq!(unchecked.status, Status::Localized, "{unchecked:?}");
+    let pose = unchecked.map_from_laser.unwrap();
+    assert_eq!(classify(Some(&pose), &truth).0, Outcome::Wrong);
+}
+
 /// The same scans from a ROS 2 bag and from a CARMEN log get the same answers: the CARMEN reader
 /// rounds beam angles to float32 as a LaserScan carries them, so the scans are the same.
 #[test]
