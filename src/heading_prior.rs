@@ -9,12 +9,14 @@
 //! triangle and pair matches whose pose heading the prior rules out before it scores and clusters
 //! them: on the shared buildings most geometric matches are wrong, and most of those are turned.
 //!
-//! Measured 2026-12-18 (`mask_probe`, the defaults): on the localizable queries of the five indoor
-//! corrected logs and the two cases the true heading is allowed for all but two (Intel queries 286
-//! and 287, a cluttered corner, which needed `min_correlation` 0.2-0.24), with a mean of 30 %
-//! (the Infinite Corridor) to 76 % (CSAIL) of the headings allowed: Intel 37-38 %, ACES 36 %,
-//! Freiburg 079 57 %. On the ACES case the pair matches per scan fell from 11.9 to 6.1 thousand
-//! and the hypotheses took about 0.75x the time; with them `cif` gained right answers on every
+//! Measured 2026-12-18 with the defaults (the integration test `heading_prior` checks the cases):
+//! on the localizable queries of the five indoor corrected logs and the two cases the true heading
+//! is allowed for all but two (Intel queries 286 and 287, a cluttered corner, which needed
+//! `min_correlation` 0.2-0.24), with a mean of 30 % (the Infinite Corridor) to 76 % (CSAIL) of
+//! the headings allowed: Intel 37-38 %, ACES 36 %, Freiburg 079 57 %. On the ACES case the pair
+//! matches per scan fell from 11.9 to 6.1 thousand; the hypotheses took 0.75-0.93x the time (the
+//! first in one binary with the prior off and on, the second against the previous commit's binary
+//! on a busier machine, where the fast path's median moved within the noise); with them `cif` gained right answers on every
 //! query set (the report's 422: 78.2 / 3.3 -> 79.1 / 3.3 % right / wrong; every 5th, 567: 78.1 /
 //! 4.4 -> 79.2 / 3.9; the whole cases: 258 / 11 -> 259 / 9 of 292 and 82 / 3 -> 83 / 3 of 104)
 //! and `auto` went 86.3 / 0.9 -> 86.5 / 0.9, 86.4 / 1.2 -> 86.6 / 1.2, 281 / 3 -> 280 / 4 and
@@ -113,7 +115,7 @@ impl HeadingMask {
         }
     }
 
-    /// Whether a pose with this heading [rad] is allowed.
+    /// Whether a pose with this heading [rad] is allowed (a non-finite heading is not judged).
     pub fn allows(&self, heading_rad: f64) -> bool {
         !heading_rad.is_finite() || self.allowed[bin(heading_rad)]
     }

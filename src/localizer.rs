@@ -153,8 +153,8 @@ pub struct LayeringConfig {
     /// scan's corners on the map's; a wrong place that explains the walls leaves them off. 0 turns
     /// the check off. Default 0.5.
     ///
-    /// Measured 2026-12-18 on `auto`'s `localized` answers to the whole cases' localizable queries
-    /// (`kp_probe`): of 368 right answers 365 put at least 60 % of their keypoints on map
+    /// Measured 2026-12-18 on `auto`'s `localized` answers to the whole cases' localizable queries,
+    /// with the heading prior: of 368 right answers 365 put at least 60 % of their keypoints on map
     /// keypoints, 2 between 50 and 60 %, 1 at 47 % (Intel 236, 15 keypoints); of the 5 wrong
     /// ones, the two with more than 4 keypoints at 36 % (Intel 387, 11 keypoints, a place 15 m off
     /// scoring 0.63) and 43 % (ACES 44, 7 keypoints, the 180-degree twin 39 m away), the three
@@ -418,6 +418,14 @@ pub struct LocalizeStats {
     pub verified: usize,
     /// Whether the fallback ran.
     pub fallback_ran: bool,
+    /// Share of the headings the heading prior allowed the fast path's matches (0 when the fast
+    /// path did not run).
+    pub headings_allowed: f64,
+    /// Triangle and pair matches the heading prior dropped.
+    pub turned_away: usize,
+    /// Share of the scan's keypoints within `keypoint_agreement_radius_m` of a map keypoint at the
+    /// best pose; `None` when the check did not apply (too few keypoints, no best pose, off).
+    pub keypoint_agreement: Option<f64>,
     /// Resampling, keypoints and descriptors [ms].
     pub features_ms: f64,
     /// Hypothesis generation, and the coarse fit that picks the promoted ones [ms].
@@ -426,7 +434,7 @@ pub struct LocalizeStats {
     pub refine_ms: f64,
     /// Branch and bound [ms].
     pub bnb_ms: f64,
-    /// Everything [ms].
+    /// Everything, from the scan to the answer (the pose polish included) [ms].
     pub total_ms: f64,
 }
 
@@ -556,8 +564,7 @@ impl MapIndex {
             ..LocalizeStats::default()
         };
         if stats.valid_beams < self.layering.min_valid_beams {
-            stats.total_ms = elapsed_ms(started);
-            return self.answer(scan, &[], &[], stats);
+            return self.answer(scan, &[], &[], stats, started);
         }
         let t = Instant::now();
         let ScanInputs {
@@ -571,7 +578,9 @@ impl MapIndex {
             stats.keypoints = descriptors.len();
             stats.features_ms = elapsed_ms(t);
             let t = Instant::now();
-            let hypotheses = self.features.hypotheses_within(&descriptors, &headings).0;
+            let (hypotheses, found) = self.features.hypotheses_within(&descriptors, &headings);
+            stats.headings_allowed = headings.share();
+            stats.turned_away = found.turned_away;
             stats.cif_hypotheses = hypotheses.len();
             let poses = self.refinement_order(scan, &hypotheses);
             stats.hypotheses_ms = elapsed_ms(t);
@@ -592,8 +601,7 @@ impl MapIndex {
                 });
             if method == Method::Cif || confident {
                 stats.verified = candidates.len();
-                stats.total_ms = elapsed_ms(started);
-                return self.answer(scan, &scan_features, &candidates, stats);
+                return self.answer(scan, &scan_features, &candidates, stats, started);
             }
         } else {
             stats.features_ms = elapsed_ms(t);
@@ -632,8 +640,7 @@ impl MapIndex {
         self.settle(scan, &mut candidates);
         stats.refine_ms += elapsed_ms(t);
         stats.verified = candidates.len();
-        stats.total_ms = elapsed_ms(started);
-        self.answer(scan, &scan_features, &candidates, stats)
+        self.answer(scan, &scan_features, &candidates, stats, started)
     }
 
     /// The poses of `hypotheses` (support order) the fast path refines: the first
@@ -883,11 +890,18 @@ impl MapIndex {
     /// Whether `map_from_laser` puts enough of the scan's keypoints on map keypoints (see
     /// `LayeringConfig::min_keypoint_agreement`); true for scans with too few keypoints to tell.
     fn keypoints_agree(&self, scan_features: &[Feature], map_from_laser: &Pose2) -> bool {
+        self.keypoint_agreement(scan_features, map_from_laser)
+            .is_none_or(|share| share >= self.layering.min_keypoint_agreement)
+    }
+
+    /// The share of the scan's keypoints that `map_from_laser` puts on map keypoints, `None` when
+    /// the check is off or the scan has too few keypoints.
+    fn keypoint_agreement(&self, scan_features: &[Feature], map_from_laser: &Pose2) -> Option<f64> {
         let l = &self.layering;
         if l.min_keypoint_agreement <= 0.0
             || scan_features.len() < l.keypoint_agreement_min_keypoints.max(1)
         {
-            return true;
+            return None;
         }
         let near = scan_features
             .iter()
@@ -897,7 +911,7 @@ impl MapIndex {
                     .is_some_and(|d| d < l.keypoint_agreement_radius_m)
             })
             .count();
-        near as f64 >= l.min_keypoint_agreement * scan_features.len() as f64
+        Some(near as f64 / scan_features.len() as f64)
     }
 
     fn answer(
@@ -905,13 +919,19 @@ impl MapIndex {
         scan: &Scan,
         scan_features: &[Feature],
         candidates: &[Candidate],
-        stats: LocalizeStats,
+        mut stats: LocalizeStats,
+        started: Instant,
     ) -> Localization {
         let mut decision = self.decide(candidates);
-        if let (Status::Localized, Some(best)) = (decision.status, decision.best) {
-            if !self.keypoints_agree(scan_features, &candidates[best].map_from_laser) {
-                decision.status = Status::NotFound;
-            }
+        stats.keypoint_agreement = decision
+            .best
+            .and_then(|i| self.keypoint_agreement(scan_features, &candidates[i].map_from_laser));
+        if decision.status == Status::Localized
+            && stats
+                .keypoint_agreement
+                .is_some_and(|share| share < self.layering.min_keypoint_agreement)
+        {
+            decision.status = Status::NotFound;
         }
         let polished = match (
             decision.status,
@@ -928,6 +948,8 @@ impl MapIndex {
             method: candidates[i].method,
         });
         let with_pose = decision.status != Status::NotFound;
+        // Everything up to here, the pose polish included.
+        stats.total_ms = elapsed_ms(started);
         Localization {
             status: decision.status,
             map_from_laser: best.filter(|_| with_pose).map(|c| c.map_from_laser),
@@ -1221,11 +1243,23 @@ mod tests {
             range_max_m: 10.0,
             ranges_m: vec![],
         };
-        let answer = index.answer(&no_beams, &[], &agreed_best, LocalizeStats::default());
+        let answer = index.answer(
+            &no_beams,
+            &[],
+            &agreed_best,
+            LocalizeStats::default(),
+            Instant::now(),
+        );
         assert!(answer.paths_agree);
         assert!(
             !index
-                .answer(&no_beams, &[], &clear, LocalizeStats::default())
+                .answer(
+                    &no_beams,
+                    &[],
+                    &clear,
+                    LocalizeStats::default(),
+                    Instant::now()
+                )
                 .paths_agree
         );
     }

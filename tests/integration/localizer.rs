@@ -188,6 +188,9 @@ fn a_best_pose_whose_keypoints_miss_the_maps_is_not_localized() {
     let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
     let checked = index.localize(&scans[387], Method::Auto);
     assert_ne!(checked.status, Status::Localized, "{checked:?}");
+    let share = checked.stats.keypoint_agreement.unwrap();
+    assert!(share < 0.5, "{share}");
+    assert!(checked.stats.headings_allowed > 0.0 && checked.stats.headings_allowed < 1.0);
     let unchecked = index
         .with_layering(LayeringConfig {
             min_keypoint_agreement: 0.0,
