@@ -595,11 +595,14 @@ impl MapIndex {
             );
             stats.refine_ms += elapsed_ms(t);
             self.settle(scan, &mut candidates);
-            let confident = self.confident(&candidates, stats.keypoints)
-                && self.decide_strictly(&candidates).best.is_some_and(|i| {
-                    self.keypoints_agree(&scan_features, &candidates[i].map_from_laser)
-                });
-            if method == Method::Cif || confident {
+            // The fast path answers alone when it is confident and the best's keypoints agree.
+            let confident = || {
+                self.confident(&candidates, stats.keypoints)
+                    && self.decide_strictly(&candidates).best.is_some_and(|i| {
+                        self.keypoints_agree(&scan_features, &candidates[i].map_from_laser)
+                    })
+            };
+            if method == Method::Cif || confident() {
                 stats.verified = candidates.len();
                 return self.answer(scan, &scan_features, &candidates, stats, started);
             }
