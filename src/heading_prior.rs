@@ -190,19 +190,19 @@ impl WallDirections {
             .filter(|(_, &w)| w > 0.0)
             .map(|(a, &w)| (a, w))
             .collect();
-        let correlation: Vec<f64> = (0..BINS)
-            .map(|turn| seen.iter().map(|&(a, w)| w * self.twice[a + turn]).sum())
-            .collect();
+        let correlation: [f64; BINS] =
+            std::array::from_fn(|turn| seen.iter().map(|&(a, w)| w * self.twice[a + turn]).sum());
         let best = correlation.iter().copied().fold(0.0, f64::max);
         if best <= 0.0 {
             return HeadingMask::all();
         }
-        let reach = (c.dilation_rad / PI * BINS as f64).ceil() as usize;
+        // Half the circle of reach already allows every heading.
+        let reach = ((c.dilation_rad / PI * BINS as f64).ceil() as usize).min(BINS / 2);
         let mut allowed = [false; BINS];
         for (turn, &value) in correlation.iter().enumerate() {
             if value >= c.min_correlation * best {
-                for k in 0..=2 * reach.min(BINS / 2) {
-                    allowed[(turn + BINS * 2 + k - reach.min(BINS / 2)) % BINS] = true;
+                for k in 0..=2 * reach {
+                    allowed[(turn + BINS + k - reach) % BINS] = true;
                 }
             }
         }
