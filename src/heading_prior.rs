@@ -120,6 +120,26 @@ impl HeadingMask {
         !heading_rad.is_finite() || self.allowed[bin(heading_rad)]
     }
 
+    /// Whether any heading in `[from_rad, from_rad + width_rad]` (modulo 180 degrees) may be allowed:
+    /// conservative by one bin at each end, so it never rules out a heading [`allows`](Self::allows)
+    /// admits. A width of half a turn or more, or a non-finite bound, admits.
+    pub fn allows_any(&self, from_rad: f64, width_rad: f64) -> bool {
+        if !(from_rad.is_finite() && width_rad.is_finite()) || width_rad >= PI {
+            return true;
+        }
+        let first = bin(from_rad) + BINS - 1;
+        let last = first + 2 + (width_rad.max(0.0) / PI * BINS as f64).ceil() as usize;
+        (first..=last).any(|b| self.allowed[b % BINS])
+    }
+
+    /// A mask that allows the 1-degree bins (modulo 180 degrees) for which `allow(bin)` holds.
+    #[cfg(test)]
+    pub(crate) fn from_bins(allow: impl Fn(usize) -> bool) -> Self {
+        Self {
+            allowed: std::array::from_fn(allow),
+        }
+    }
+
     /// The share of headings allowed, in (0, 1].
     pub fn share(&self) -> f64 {
         self.allowed.iter().filter(|&&a| a).count() as f64 / BINS as f64
@@ -273,6 +293,36 @@ mod tests {
         let walls = WallDirections::from_normals(&normals, off).unwrap();
         let long = vec![line(Point2::new(1.0, -3.0), Point2::new(1.0, 3.0))];
         assert_eq!(walls.mask(&long), HeadingMask::all());
+    }
+
+    #[test]
+    fn allows_any_never_rules_out_an_allowed_heading() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..200 {
+            // Masks of a few allowed runs, like real ones.
+            let mut allowed = [false; BINS];
+            for _ in 0..rng.random_range(1..4) {
+                let (first, len) = (rng.random_range(0..BINS), rng.random_range(1..30));
+                for b in first..first + len {
+                    allowed[b % BINS] = true;
+                }
+            }
+            let mask = HeadingMask { allowed };
+            let from = rng.random_range(-10.0..10.0);
+            let width = rng.random_range(0.0..0.5);
+            let any = (0..=200).any(|k| mask.allows(from + width * k as f64 / 200.0));
+            if any {
+                assert!(mask.allows_any(from, width), "from {from} width {width}");
+            }
+        }
+        // And it does rule out: a mask with one allowed bin refuses most windows.
+        let mut one = [false; BINS];
+        one[90] = true;
+        let mask = HeadingMask { allowed: one };
+        assert!(mask.allows_any(PI / 2.0, 0.01));
+        assert!(!mask.allows_any(0.0, 0.1));
+        assert!(mask.allows_any(0.0, PI));
     }
 
     #[test]

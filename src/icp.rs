@@ -8,6 +8,11 @@
 //! covariance comes from the final Hessian, scaled by the residual variance (Censi 2007 uses the same
 //! first-order estimate for ICP).
 //!
+//! A refinement runs in two phases: correspondences read from the lookup cell alone while the pose
+//! still moves (`IcpConfig::approximate_until_m`), then the exact nearest point until the updates
+//! are negligible or the cost stalls (`IcpConfig::stall_cost_change`); a caller may stop a
+//! refinement that can no longer matter ([`IcpMap::refine_while`]).
+//!
 //! Measured and not adopted (2026-12-18, `cif` on the whole cases): the dense term as the distance to
 //! the nearest map point read from a bilinearly interpolated distance transform, with its gradient
 //! (Fitzgibbon 2003's LM-ICP), instead of the nearest-point lookup and normals. An iteration costs
@@ -94,6 +99,35 @@ pub struct IcpConfig {
     /// -> 78.2 / 3.1). Run to convergence on all points, the fine stage took 16 more iterations
     /// after 17 coarse ones (21 in all without it): the subsample's optimum is not the full set's.
     pub scan_voxel_m: f64,
+    /// ICP starts in an approximate phase, in which a point's correspondence is the map point
+    /// nearest to the centre of its lookup cell (one read instead of the 3 x 3 neighbourhood's
+    /// list), and turns exact when an update moves less than this [m] and turns less than this
+    /// [rad], or when the cost stalls (`stall_cost_change`). 0 keeps every iteration exact; without
+    /// a lookup grid every iteration is exact. Default 1e-3.
+    ///
+    /// Measured 2026-12-18 (the cases' queries, `cif`, one thread): an approximate iteration costs
+    /// 0.69x an exact one; with the default (and no other change) the refinements ran 57 thousand
+    /// approximate and 23 thousand exact iterations on the Intel case instead of 70 thousand exact
+    /// ones, refinement 0.85x. On every 2nd localizable query of the five logs (1225) `auto` went
+    /// from 1023 right / 16 wrong to 1021 / 18 and `cif` from 923 / 46 to 928 / 40; on the whole
+    /// cases (396) `auto` from 367 / 3 to 369 / 3. The answers that moved sat at the decision's
+    /// margin (0.08 -> 0.09 and the like). The point's cell alone for every iteration (2026-12-15)
+    /// had made 6 more answers of every 5th query wrong: the exact phase is what keeps them.
+    pub approximate_until_m: f64,
+    /// A phase (approximate, then exact) ends when the cost per residual, at the final
+    /// correspondence distance, changed by less than this share over the last 3 iterations: the
+    /// pose then slides millimetres per iteration over a flat cost (the lookup's nearest points
+    /// and their normals make it bumpy at that scale), and runs that slide are mostly wrong
+    /// hypotheses. 0 turns it off. Default 0.01.
+    ///
+    /// Measured 2026-12-18, with the approximate phase and `LayeringConfig::abandon_after_iterations`:
+    /// iterations on the Intel case's queries 55 -> 45 thousand (ACES 25 -> 19), refinement about
+    /// 0.9x; every 2nd query of the logs `auto` 1022 / 18 -> 1023 / 19, `cif` 929 / 40 -> 930 / 42;
+    /// the whole cases `auto` 369 / 3 -> 368 / 2. 0.005 and 0.02 saved 0.8x and 1.1x as many
+    /// iterations. Capping the exact phase at 2 iterations on top (2026-12-18): the whole cases
+    /// `auto` 365 / 2 and `cif` 342 / 10 against 368 / 2 and 344 / 9, so the exact phase runs to
+    /// its end.
+    pub stall_cost_change: f64,
 }
 
 impl Default for IcpConfig {
@@ -115,6 +149,8 @@ impl Default for IcpConfig {
             lookup_cell_m: 0.05,
             max_lookup_cells: 100_000_000,
             scan_voxel_m: 0.0,
+            approximate_until_m: 1e-3,
+            stall_cost_change: 0.01,
         }
     }
 }
@@ -162,6 +198,17 @@ impl IcpConfig {
                 message: format!("must be 0 or more, got {}", self.scan_voxel_m),
             });
         }
+        for (field, value) in [
+            ("approximate_until_m", self.approximate_until_m),
+            ("stall_cost_change", self.stall_cost_change),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(ConfigError {
+                    field,
+                    message: format!("must be 0 or more, got {value}"),
+                });
+            }
+        }
         if !(self.feature_gain.is_finite() && self.feature_gain >= 0.0) {
             return Err(ConfigError {
                 field: "feature_gain",
@@ -194,6 +241,11 @@ pub struct IcpMap {
     normals: Vec<Option<Vector2<f64>>>,
     tree: ImmutableKdTree<f64, 2>,
     lookup: Option<NearestLookup>,
+    /// Each map point with its normal in f32 (`x, y, nx, ny`; NaN normal where there is none), for
+    /// the approximate phase: one 16-byte read per correspondence, and small enough to stay in
+    /// cache (the exact phase reads `points` and `normals`; reading this there instead, 2026-12-18,
+    /// gained nothing measurable).
+    packed: Vec<[f32; 4]>,
     features: Vec<Feature>,
     feature_grid: Option<FeatureGrid>,
     config: IcpConfig,
@@ -213,7 +265,7 @@ impl std::fmt::Debug for IcpMap {
 pub struct IcpResult {
     /// The refined `map_from_laser`.
     pub map_from_laser: Pose2,
-    /// Whether the updates became negligible before `max_iterations`.
+    /// Whether the updates became negligible (or the cost stalled) before `max_iterations`.
     pub converged: bool,
     /// Iterations run.
     pub iterations: usize,
@@ -284,11 +336,20 @@ impl IcpMap {
                 )
             })
             .flatten();
+        let packed = points
+            .iter()
+            .zip(&normals)
+            .map(|(p, n): (&Point2<f64>, &Option<Vector2<f64>>)| {
+                let n = n.unwrap_or(Vector2::new(f64::NAN, f64::NAN));
+                [p.x as f32, p.y as f32, n.x as f32, n.y as f32]
+            })
+            .collect();
         Ok(Self {
             points,
             normals,
             tree,
             lookup,
+            packed,
             features,
             feature_grid,
             config,
@@ -336,6 +397,19 @@ impl IcpMap {
         scan_features: &[Feature],
         initial: &Pose2,
     ) -> Option<IcpResult> {
+        self.refine_while(scan_points, scan_features, initial, |_, _| true)
+    }
+
+    /// [`refine`](Self::refine) that asks `keep_going(iterations, pose)` after each iteration that
+    /// has not converged, and stops there (not converged) when it says no: the caller abandons a
+    /// hypothesis that can no longer matter.
+    pub fn refine_while(
+        &self,
+        scan_points: &[Point2<f64>],
+        scan_features: &[Feature],
+        initial: &Pose2,
+        mut keep_going: impl FnMut(usize, &Pose2) -> bool,
+    ) -> Option<IcpResult> {
         let c = &self.config;
         if self.points.is_empty() {
             return None;
@@ -349,9 +423,17 @@ impl IcpMap {
         let mut converged = false;
         let mut iterations = 0;
         let mut last = None;
+        let mut approximate = self.lookup.is_some() && c.approximate_until_m > 0.0;
+        // The cost per residual of the last 4 iterations of this phase at the final distance.
+        let mut costs = [0.0; 4];
+        let mut counted = 0;
         for _ in 0..c.max_iterations {
             iterations += 1;
-            let step = self.linearize(scan_points, scan_features, &x, max_distance);
+            let step = if approximate {
+                self.linearize_approximate(scan_points, scan_features, &x, max_distance)
+            } else {
+                self.linearize(scan_points, scan_features, &x, max_distance)
+            };
             if step.correspondences < c.min_correspondences {
                 return None;
             }
@@ -365,10 +447,29 @@ impl IcpMap {
                 }
             };
             x += dx;
+            if max_distance <= c.final_max_distance_m {
+                costs[counted % 4] =
+                    step.weighted_squared_residuals / step.residual_count.max(1) as f64;
+                counted += 1;
+            }
+            let stalled = c.stall_cost_change > 0.0 && counted >= 4 && {
+                let (now, before) = (costs[(counted - 1) % 4], costs[counted % 4]);
+                (now - before).abs() <= c.stall_cost_change * before
+            };
             last = Some(step);
             max_distance = (max_distance * c.distance_decay).max(c.final_max_distance_m);
-            if dx.xy().norm() < c.converged_translation_m && dx.z.abs() < c.converged_rotation_rad {
+            let small =
+                |limit_m: f64, limit_rad: f64| dx.xy().norm() < limit_m && dx.z.abs() < limit_rad;
+            if approximate {
+                if stalled || small(c.approximate_until_m, c.approximate_until_m) {
+                    approximate = false;
+                    counted = 0;
+                }
+            } else if stalled || small(c.converged_translation_m, c.converged_rotation_rad) {
                 converged = true;
+                break;
+            }
+            if !keep_going(iterations, &pose2(x.x, x.y, x.z)) {
                 break;
             }
         }
@@ -413,6 +514,40 @@ impl IcpMap {
         }
     }
 
+    /// [`Self::linearize`] with each point's correspondence the map point nearest to the centre of
+    /// its lookup cell (one read of the cell, one of the packed point and normal).
+    fn linearize_approximate(
+        &self,
+        scan_points: &[Point2<f64>],
+        scan_features: &[Feature],
+        x: &Vector3<f64>,
+        max_distance: f64,
+    ) -> Linearization {
+        let c = &self.config;
+        let Some(lookup) = &self.lookup else {
+            return self.linearize(scan_points, scan_features, x, max_distance);
+        };
+        let (sin, cos) = x.z.sin_cos();
+        let mut out = Linearization::default();
+        let max_d2 = max_distance * max_distance;
+        for p in scan_points {
+            let rp = Vector2::new(cos * p.x - sin * p.y, sin * p.x + cos * p.y);
+            let q = Point2::new(rp.x + x.x, rp.y + x.y);
+            let Some(nearest) = lookup.own(&q) else {
+                continue;
+            };
+            let [px, py, nx, ny] = self.packed[nearest];
+            let error = Vector2::new(q.x - px as f64, q.y - py as f64);
+            if error.norm_squared() > max_d2 {
+                continue;
+            }
+            let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
+            out.add_point(&error, &rp, normal, c);
+        }
+        self.add_features(scan_features, x, &mut out);
+        out
+    }
+
     fn linearize(
         &self,
         scan_points: &[Point2<f64>],
@@ -426,44 +561,28 @@ impl IcpMap {
             |p: &Point2<f64>| Point2::new(cos * p.x - sin * p.y + x.x, sin * p.x + cos * p.y + x.y);
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
-        let add = |residual: f64, jacobian: Vector3<f64>, weight: f64, out: &mut Linearization| {
-            out.hessian += jacobian * jacobian.transpose() * weight;
-            out.gradient += jacobian * (residual * weight);
-            out.weighted_squared_residuals += weight * residual * residual;
-            out.residual_count += 1;
-        };
         for p in scan_points {
             let q = transform(p);
             let Some(nearest) = self.nearest_point(&q) else {
                 continue;
             };
-            let target = self.points[nearest];
-            let error = q - target;
+            let error = q - self.points[nearest];
             if error.norm_squared() > max_d2 {
                 continue;
             }
-            // d(R p)/d theta = (-(R p)_y, (R p)_x)
             let rp = Vector2::new(q.x - x.x, q.y - x.y);
-            let d_theta = Vector2::new(-rp.y, rp.x);
-            out.correspondences += 1;
-            let distance = error.norm();
-            out.squared_residuals += distance * distance;
-            if distance < c.inlier_distance_m {
-                out.inliers += 1;
-            }
-            match self.normals[nearest] {
-                Some(n) => {
-                    let r = n.dot(&error);
-                    let w = cauchy(r, c.kernel_scale_m);
-                    add(r, Vector3::new(n.x, n.y, n.dot(&d_theta)), w, &mut out);
-                }
-                None => {
-                    let w = cauchy(distance, c.kernel_scale_m);
-                    add(error.x, Vector3::new(1.0, 0.0, d_theta.x), w, &mut out);
-                    add(error.y, Vector3::new(0.0, 1.0, d_theta.y), w, &mut out);
-                }
-            }
+            out.add_point(&error, &rp, self.normals[nearest], c);
         }
+        self.add_features(scan_features, x, &mut out);
+        out
+    }
+
+    /// The keypoint correspondences of one linearization (weighted by descriptor similarity).
+    fn add_features(&self, scan_features: &[Feature], x: &Vector3<f64>, out: &mut Linearization) {
+        let c = &self.config;
+        let (sin, cos) = x.z.sin_cos();
+        let transform =
+            |p: &Point2<f64>| Point2::new(cos * p.x - sin * p.y + x.x, sin * p.x + cos * p.y + x.y);
         if let (Some(grid), true) = (&self.feature_grid, c.feature_gain > 0.0) {
             for f in scan_features {
                 let q = transform(&f.position);
@@ -486,12 +605,11 @@ impl IcpMap {
                 let error = q - target.position;
                 let w = c.feature_gain * inverse * cauchy(error.norm(), c.kernel_scale_m * 2.0);
                 let rp = Vector2::new(q.x - x.x, q.y - x.y);
-                add(error.x, Vector3::new(1.0, 0.0, -rp.y), w, &mut out);
-                add(error.y, Vector3::new(0.0, 1.0, rp.x), w, &mut out);
+                out.add(error.x, Vector3::new(1.0, 0.0, -rp.y), w);
+                out.add(error.y, Vector3::new(0.0, 1.0, rp.x), w);
                 out.feature_pairs += 1;
             }
         }
-        out
     }
 }
 
@@ -517,6 +635,10 @@ struct NearestLookup {
     /// thirds of the lookups on the cases' queries read a list: of 2 points for 29 %, 3 for 16 %,
     /// 4 or more for 22 %.)
     neighbourhood: Vec<u32>,
+    /// Per cell, the point nearest to its centre (`u32::MAX` beyond the padding): the approximate
+    /// phase's correspondence ([`IcpConfig::approximate_until_m`]), at most half a cell diagonal
+    /// from the exact nearest point.
+    own: Vec<u32>,
     /// `count, index, index, ...` for each cell whose neighbourhood holds several points.
     lists: Vec<u32>,
 }
@@ -640,8 +762,20 @@ impl NearestLookup {
             width,
             height,
             neighbourhood,
+            own: nearest,
             lists,
         })
+    }
+
+    /// The point nearest to the centre of `q`'s cell.
+    fn own(&self, q: &Point2<f64>) -> Option<usize> {
+        let col = (q.x - self.min_corner.x) / self.cell_m;
+        let row = (q.y - self.min_corner.y) / self.cell_m;
+        if !(col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64) {
+            return None;
+        }
+        let entry = self.own[row as usize * self.width + col as usize];
+        (entry != u32::MAX).then_some(entry as usize)
     }
 
     /// The nearest of the points stored in the 3 x 3 cells around `q`'s cell, by true distance:
@@ -791,6 +925,48 @@ struct Linearization {
     weighted_squared_residuals: f64,
 }
 
+impl Linearization {
+    /// One weighted residual with its Jacobian in (x, y, theta).
+    fn add(&mut self, residual: f64, jacobian: Vector3<f64>, weight: f64) {
+        self.hessian += jacobian * jacobian.transpose() * weight;
+        self.gradient += jacobian * (residual * weight);
+        self.weighted_squared_residuals += weight * residual * residual;
+        self.residual_count += 1;
+    }
+
+    /// One dense correspondence: `error` from the map point to the transformed scan point, `rp`
+    /// the rotated scan point (without the translation); point-to-plane along the map point's
+    /// normal, point-to-point where it has none.
+    fn add_point(
+        &mut self,
+        error: &Vector2<f64>,
+        rp: &Vector2<f64>,
+        normal: Option<Vector2<f64>>,
+        c: &IcpConfig,
+    ) {
+        // d(R p)/d theta = (-(R p)_y, (R p)_x)
+        let d_theta = Vector2::new(-rp.y, rp.x);
+        self.correspondences += 1;
+        let distance = error.norm();
+        self.squared_residuals += distance * distance;
+        if distance < c.inlier_distance_m {
+            self.inliers += 1;
+        }
+        match normal {
+            Some(n) => {
+                let r = n.dot(error);
+                let w = cauchy(r, c.kernel_scale_m);
+                self.add(r, Vector3::new(n.x, n.y, n.dot(&d_theta)), w);
+            }
+            None => {
+                let w = cauchy(distance, c.kernel_scale_m);
+                self.add(error.x, Vector3::new(1.0, 0.0, d_theta.x), w);
+                self.add(error.y, Vector3::new(0.0, 1.0, d_theta.y), w);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -878,6 +1054,73 @@ mod tests {
             let cov = result.covariance.unwrap();
             assert!(cov[(0, 0)] > 0.0 && cov[(0, 0)] < 1e-3, "{cov}");
         }
+    }
+
+    /// The scan of [`walls`] seen from `truth`, every third point with 1 cm of noise (laser frame).
+    fn noisy_scan(map_points: &[Point2<f64>], truth: &Pose2, seed: u64) -> Vec<Point2<f64>> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        map_points
+            .iter()
+            .step_by(3)
+            .map(|p| {
+                let noisy =
+                    p + Vector2::new(rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01));
+                truth.inverse_transform_point(&noisy)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_approximate_phase_ends_where_exact_icp_does() {
+        let map_points = walls();
+        let exact_config = IcpConfig {
+            approximate_until_m: 0.0,
+            stall_cost_change: 0.0,
+            ..IcpConfig::default()
+        };
+        let phased = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
+        let exact = IcpMap::new(map_points.clone(), vec![], exact_config).unwrap();
+        let truth = pose2(3.0, 1.5, 0.7);
+        let scan = noisy_scan(&map_points, &truth, 5);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        for _ in 0..10 {
+            let start = pose2(
+                truth.translation.x + rng.random_range(-0.3..0.3),
+                truth.translation.y + rng.random_range(-0.3..0.3),
+                truth.rotation.angle() + rng.random_range(-0.08..0.08),
+            );
+            let a = phased.refine(&scan, &[], &start).unwrap();
+            let b = exact.refine(&scan, &[], &start).unwrap();
+            let (dt, dr) = pose_error(&a.map_from_laser, &b.map_from_laser);
+            assert!(
+                dt < 0.005 && dr < 0.002,
+                "from {start:?}: {dt} m {dr} rad apart"
+            );
+            assert!(a.converged && b.converged);
+        }
+    }
+
+    #[test]
+    fn a_refinement_stops_where_the_caller_says() {
+        let map_points = walls();
+        let icp = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
+        let truth = pose2(3.0, 1.5, 0.7);
+        let scan = noisy_scan(&map_points, &truth, 7);
+        let start = pose2(3.25, 1.3, 0.64);
+        let mut asked = Vec::new();
+        let stopped = icp
+            .refine_while(&scan, &[], &start, |iterations, _| {
+                asked.push(iterations);
+                iterations < 3
+            })
+            .unwrap();
+        assert_eq!(asked, [1, 2, 3]);
+        assert_eq!(stopped.iterations, 3);
+        assert!(!stopped.converged);
+        // Left to run, the same refinement goes further.
+        let full = icp.refine(&scan, &[], &start).unwrap();
+        assert!(full.iterations > 3 && full.converged, "{full:?}");
+        assert!(pose_error(&full.map_from_laser, &truth).0 < 0.02);
     }
 
     #[test]

@@ -105,6 +105,24 @@ pub struct LayeringConfig {
     /// (any one suffices); otherwise the fallback runs. More keypoints agreeing on one pose is evidence
     /// a lower score lacks, so the tiers trade keypoints for score.
     pub accept_tiers: Vec<AcceptTier>,
+    /// A refinement whose pose, after this many ICP iterations, has a score bound
+    /// ([`Verifier::score_bounds`]) under the best bound so far less `abandon_below_best` stops
+    /// there: it stays a candidate at that pose and bound (verified in full only if it becomes
+    /// the best or the runner-up), so the runner-ups that keep the decision honest are still
+    /// there. 0 never abandons. Default 8: the correspondence distance has reached its final
+    /// value (after 6 iterations) and the pose moves centimetres at most from there.
+    ///
+    /// Measured 2026-12-18 with `IcpConfig::approximate_until_m` (one thread): ICP iterations on
+    /// the Intel case's queries 80 -> 55 thousand, ACES 30.7 -> 25.3 (refinement 0.8x and 0.9x);
+    /// every 2nd localizable query of the five logs (1225) `auto` 1021 right / 18 wrong -> 1022 /
+    /// 18, `cif` 928 / 40 -> 929 / 40; the whole cases (396) the same counts. After 6 iterations,
+    /// or with a band of 0.4, the answers were as close (one wrong answer more or fewer) and the
+    /// time within the noise. A band of 0.3 after 4 iterations had turned a right answer wrong
+    /// (see `max_cif_hypotheses`): 0.5 is the band that keeps every hypothesis ending within 0.3
+    /// of the best on the cases' queries.
+    pub abandon_after_iterations: usize,
+    /// See `abandon_after_iterations`. Default 0.5.
+    pub abandon_below_best: f64,
     /// Scans with fewer valid beams are `not_found` at once.
     pub min_valid_beams: usize,
     /// The fallback's initial bound is the fast path's best pose (by the strict score) scored by
@@ -169,6 +187,8 @@ pub struct LayeringConfig {
 impl Default for LayeringConfig {
     fn default() -> Self {
         Self {
+            abandon_after_iterations: 8,
+            abandon_below_best: 0.5,
             max_cif_hypotheses: 10,
             promoted_cif_hypotheses: 2,
             prerank_hit_distance_m: 0.3,
@@ -237,6 +257,13 @@ impl LayeringConfig {
             return Err(ConfigError {
                 field: "prerank_hit_distance_m",
                 message: format!("must be a positive number of metres, got {d}"),
+            });
+        }
+        let band = self.abandon_below_best;
+        if !(band.is_finite() && band >= 0.0) {
+            return Err(ConfigError {
+                field: "abandon_below_best",
+                message: format!("must be 0 or more, got {band}"),
             });
         }
         let share = self.min_keypoint_agreement;
@@ -691,11 +718,26 @@ impl MapIndex {
         method: PathName,
         out: &mut Vec<Candidate>,
     ) {
+        let l = &self.layering;
+        // The best score bound so far, the fast path's candidates included when the fallback's
+        // are refined.
+        let mut best_bound = out
+            .iter()
+            .map(|c| c.score.score)
+            .fold(f64::NEG_INFINITY, f64::max);
         for pose in poses {
-            let Some(refined) = self.icp.refine(points, scan_features, &pose) else {
+            let keep_going = |iterations: usize, pose: &Pose2| {
+                iterations != l.abandon_after_iterations
+                    || self.verifier.score_bounds(scan, pose).0 >= best_bound - l.abandon_below_best
+            };
+            let Some(refined) = self
+                .icp
+                .refine_while(points, scan_features, &pose, keep_going)
+            else {
                 continue;
             };
             let (bound, strict_bound) = self.verifier.score_bounds(scan, &refined.map_from_laser);
+            best_bound = best_bound.max(bound);
             out.push(Candidate {
                 map_from_laser: refined.map_from_laser,
                 score: PoseScore {
@@ -1035,6 +1077,13 @@ mod tests {
                     ..LayeringConfig::default()
                 },
                 "keypoint_agreement_radius_m",
+            ),
+            (
+                LayeringConfig {
+                    abandon_below_best: f64::NAN,
+                    ..LayeringConfig::default()
+                },
+                "abandon_below_best",
             ),
         ] {
             let config = LocalizerConfig {

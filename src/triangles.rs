@@ -114,6 +114,19 @@ pub struct TriangleConfig {
     pub max_scan_keypoints: usize,
     /// Whether matched triangles propose hypotheses. Default true.
     pub use_triangles: bool,
+    /// Triangles are formed from the nearest this many of the (at most `max_scan_keypoints`) scan
+    /// keypoints; pairs from all of them. Default 10.
+    ///
+    /// Pairs carry the triangles' constraint on two keypoints (a distance and two directions), and
+    /// there are far more of them: a few thousand pair proposals per scan against about a hundred
+    /// from triangles. Measured 2026-12-18 (one thread, right / wrong answers), from 16 to 10:
+    /// the hypotheses on the cases' queries 0.87x (Intel) and 0.84x (ACES); every 2nd localizable
+    /// query of the five logs (1225) `auto` 1023 / 19 both, `cif` 930 / 42 -> 931 / 42; the whole
+    /// cases (396) the same counts for both (`auto` 368 / 2, `cif` 344 / 9). With no triangles at
+    /// all (`use_triangles = false`) the counts were as close (`auto` 1020 / 19 on the logs and
+    /// 369 / 3 on the cases, before `stall_cost_change`), and the hypotheses took 0.6-0.7x: the
+    /// paper's triangles stay, on the keypoints nearest the laser, where they are best measured.
+    pub max_triangle_keypoints: usize,
     /// Whether matched keypoint pairs propose hypotheses. Default true (Intel: a pose within 0.3 m / 3
     /// degrees among the hypotheses for 76 % of the queries from triangles alone, 87 % with pairs).
     pub use_pairs: bool,
@@ -172,6 +185,7 @@ impl Default for TriangleConfig {
             max_triangles_per_view: 1000,
             max_scan_keypoints: 16,
             use_triangles: true,
+            max_triangle_keypoints: 10,
             use_pairs: true,
             min_pair_score: 0.0,
             min_founding_score: 0.6,
@@ -233,6 +247,9 @@ impl TriangleConfig {
         }
         if !(2..=1000).contains(&self.max_scan_keypoints) {
             return err("max_scan_keypoints", "must be in 2..=1000");
+        }
+        if !(3..=1000).contains(&self.max_triangle_keypoints) {
+            return err("max_triangle_keypoints", "must be in 3..=1000");
         }
         if !(self.use_triangles || self.use_pairs) {
             return err(
@@ -317,6 +334,26 @@ struct PairIndex {
     bins: DirectionBins,
 }
 
+/// Bins of a map pair's own direction (`base_rad`) modulo 180 degrees, the innermost key of the
+/// pair buckets: a scan pair reads only the bins whose headings the scan's [`HeadingMask`] may allow.
+/// Same hypotheses; on the ACES case's queries (2026-12-18, three alternating runs) the hypotheses
+/// took 0.92-0.95x the time, Intel 0.97x.
+const BASE_BINS: usize = 18;
+
+/// The base bin of a direction [rad].
+fn base_bin(angle: f64) -> usize {
+    ((angle.rem_euclid(PI) / PI * BASE_BINS as f64) as usize).min(BASE_BINS - 1)
+}
+
+/// The base bins a scan pair of direction `scan_base` [rad] reads: a match's heading is its map
+/// pair's base minus `scan_base`, so bin `k` (bases in `[k, k + 1)` bin widths, modulo 180
+/// degrees) is read when `headings` may allow a heading in `[k w - scan_base, (k + 1) w -
+/// scan_base]`. Conservative: every match whose heading `headings` allows is in a bin read.
+fn allowed_bases(headings: &HeadingMask, scan_base: f64) -> [bool; BASE_BINS] {
+    let width = PI / BASE_BINS as f64;
+    std::array::from_fn(|k| headings.allows_any(k as f64 * width - scan_base, width))
+}
+
 /// Equal bins over the circle, each at least one direction tolerance wide, so an angle's tolerance
 /// window touches at most three of them.
 #[derive(Debug, Clone, Copy)]
@@ -370,10 +407,10 @@ impl PairIndex {
                 cell,
                 index.bins.of(p.relative_rad[0] as f64),
                 index.bins.of(p.relative_rad[1] as f64),
-            )
+            ) + base_bin(p.base_rad as f64)
         };
         pairs.sort_by(|a, b| key(a).cmp(&key(b)).then(a.ends.cmp(&b.ends)));
-        let buckets = cells * bins.count * bins.count;
+        let buckets = cells * bins.count * bins.count * BASE_BINS;
         let mut starts = vec![0u32; buckets + 1];
         for p in &pairs {
             starts[key(p) + 1] += 1;
@@ -387,18 +424,21 @@ impl PairIndex {
         index
     }
 
+    /// The first bucket of `(cell, bin_a, bin_b)`; its `BASE_BINS` base bins follow.
     fn bucket(&self, cell: usize, bin_a: usize, bin_b: usize) -> usize {
-        (cell * self.bins.count + bin_a) * self.bins.count + bin_b
+        ((cell * self.bins.count + bin_a) * self.bins.count + bin_b) * BASE_BINS
     }
 
-    /// Every pair whose bucket can hold a pair within the tolerances of `(distance, rel_a, rel_b)`;
-    /// the caller applies the exact tests.
+    /// Every pair whose bucket can hold a pair within the tolerances of `(distance, rel_a, rel_b)`
+    /// and whose base bin is in `bases` (`bases[k]`: bin `k` may hold an allowed heading); the
+    /// caller applies the exact tests.
     fn near(
         &self,
         distance_m: f64,
         relative_rad: [f64; 2],
         distance_tolerance_m: f64,
         direction_tolerance_rad: f64,
+        bases: &[bool; BASE_BINS],
         mut visit: impl FnMut(&MapPair),
     ) {
         if self.pairs.is_empty() {
@@ -412,9 +452,22 @@ impl PairIndex {
         for cell in lo..=hi {
             for a in self.bins.near(relative_rad[0], direction_tolerance_rad) {
                 for b in self.bins.near(relative_rad[1], direction_tolerance_rad) {
-                    let k = self.bucket(cell as usize, a, b);
-                    let range = self.starts[k] as usize..self.starts[k + 1] as usize;
-                    self.pairs[range].iter().for_each(&mut visit);
+                    let first = self.bucket(cell as usize, a, b);
+                    // Runs of allowed base bins are contiguous in `pairs`.
+                    let mut k = 0;
+                    while k < BASE_BINS {
+                        if !bases[k] {
+                            k += 1;
+                            continue;
+                        }
+                        let from = k;
+                        while k < BASE_BINS && bases[k] {
+                            k += 1;
+                        }
+                        let range =
+                            self.starts[first + from] as usize..self.starts[first + k] as usize;
+                        self.pairs[range].iter().for_each(&mut visit);
+                    }
                 }
             }
         }
@@ -464,7 +517,8 @@ pub struct HypothesisStats {
     pub lookups: usize,
     /// Matches that passed sides, directions and the heading prior (each gives one proposal).
     pub candidates: usize,
-    /// Matches that passed sides and directions but whose heading the prior rules out.
+    /// Matches that passed sides and directions but whose heading the prior rules out (of the map
+    /// pairs read: a pair bucket whose headings the prior rules out as a whole is not read).
     pub turned_away: usize,
     /// Clusters of proposals.
     pub clusters: usize,
@@ -819,7 +873,13 @@ impl MapFeatures {
             da.total_cmp(&db).then(a.cmp(&b))
         });
         used.truncate(c.max_scan_keypoints);
+        // Triangles from the nearest `max_triangle_keypoints` of them only.
+        let mut in_triangles = vec![false; scan_descriptors.len()];
+        for &i in used.iter().take(c.max_triangle_keypoints) {
+            in_triangles[i] = true;
+        }
         used.sort_unstable();
+        let corners: Vec<usize> = used.iter().copied().filter(|&i| in_triangles[i]).collect();
         stats.scan_keypoints = used.len();
         let point = |i: usize| scan_descriptors[i].keypoint.position_m;
         let dir = |i: usize| scan_descriptors[i].keypoint.direction_rad;
@@ -830,13 +890,13 @@ impl MapFeatures {
         let mut similarity = SimilarityMemo::new(scan_descriptors, &used, &self.keypoints);
 
         if c.use_triangles {
-            for z in 2..used.len() {
+            for z in 2..corners.len() {
                 for y in 1..z {
-                    if !in_range((point(used[y]) - point(used[z])).norm()) {
+                    if !in_range((point(corners[y]) - point(corners[z])).norm()) {
                         continue;
                     }
                     for x in 0..y {
-                        let ids = [used[x], used[y], used[z]];
+                        let ids = [corners[x], corners[y], corners[z]];
                         let pts = ids.map(point);
                         if !(in_range((pts[0] - pts[1]).norm())
                             && in_range((pts[0] - pts[2]).norm()))
@@ -873,7 +933,8 @@ impl MapFeatures {
                     for (s, t) in [(a, b), (b, a)] {
                         let (_, rs, rt, scan_base) =
                             pair_invariants(&point(s), dir(s), &point(t), dir(t));
-                        self.pairs.near(d, [rs, rt], tol, dtol, |pair| {
+                        let bases = allowed_bases(headings, scan_base);
+                        self.pairs.near(d, [rs, rt], tol, dtol, &bases, |pair| {
                             stats.lookups += 1;
                             if (pair.distance_m as f64 - d).abs() > tol
                                 || angle_distance(rs, pair.relative_rad[0] as f64) > dtol
@@ -1737,7 +1798,7 @@ mod tests {
                     wrap_angle(rng.random_range(-PI..=PI)) as f32,
                     wrap_angle(rng.random_range(-PI..=PI)) as f32,
                 ],
-                base_rad: 0.0,
+                base_rad: rng.random_range(-PI..=PI) as f32,
             })
             .collect();
         let index = PairIndex::new(pairs.clone(), tol, dtol);
@@ -1769,13 +1830,15 @@ mod tests {
                     [rng.random_range(-PI..=PI), rng.random_range(-PI..=PI)],
                 )
             };
+            // Every base bin, or a random half of them.
+            let bases: [bool; BASE_BINS] = std::array::from_fn(|_| q % 3 == 0 || rng.random());
             let mut expected: Vec<[u32; 2]> = pairs
                 .iter()
-                .filter(|p| within(p, d, r))
+                .filter(|p| within(p, d, r) && bases[base_bin(p.base_rad as f64)])
                 .map(|p| p.ends)
                 .collect();
             let mut found = Vec::new();
-            index.near(d, r, tol, dtol, |p| {
+            index.near(d, r, tol, dtol, &bases, |p| {
                 inspected += 1;
                 if within(p, d, r) {
                     found.push(p.ends);
@@ -1787,6 +1850,29 @@ mod tests {
         }
         // The point of the buckets: far fewer pairs inspected than a distance window would.
         assert!(inspected < 500 * 5000 / 20, "{inspected}");
+    }
+
+    #[test]
+    fn the_base_bins_read_hold_every_heading_the_mask_allows() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let mut read = 0;
+        for _ in 0..300 {
+            // A mask of one run of allowed degrees, as the prior's often are.
+            let (first, len) = (rng.random_range(0..180), rng.random_range(1..60));
+            let mask = HeadingMask::from_bins(|b| (b + 180 - first) % 180 < len);
+            let scan_base = rng.random_range(-PI..=PI);
+            let bases = allowed_bases(&mask, scan_base);
+            read += bases.iter().filter(|&&b| b).count();
+            for _ in 0..200 {
+                let base = rng.random_range(-PI..=PI) as f32 as f64;
+                if mask.allows(base - scan_base) {
+                    assert!(bases[base_bin(base)], "base {base} scan {scan_base}");
+                }
+            }
+        }
+        // The point: most bins are skipped for masks of a sixth of the headings or less.
+        assert!(read < 300 * BASE_BINS / 2, "{read}");
     }
 
     #[test]

@@ -11,7 +11,7 @@ use crate::error::ConfigError;
 use crate::geometry::{angle_diff, heading, Pose2};
 use crate::map::{CellState, DistanceField, OccupancyGrid};
 use crate::scan::Scan;
-use nalgebra::Point2;
+use nalgebra::{Point2, Vector2};
 use serde::{Deserialize, Serialize};
 
 /// Settings of verification and of the decision.
@@ -222,14 +222,11 @@ impl Verifier {
         let (mut valid, mut hits, mut checked, mut through) = (0usize, 0usize, 0usize, 0usize);
         let mut strict_hits = 0usize;
         let step_min = 0.5 * self.grid.resolution_m();
-        let laser_heading = heading(map_from_laser);
-        for i in 0..scan.len() {
+        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
             let Some(r) = scan.valid_range(i) else {
                 continue;
             };
             valid += 1;
-            let a = scan.beam_angle(i) + laser_heading;
-            let direction = nalgebra::Vector2::new(a.cos(), a.sin());
             match self.hit(&(laser + direction * r)) {
                 Hit::Strict => (hits, strict_hits) = (hits + 1, strict_hits + 1),
                 Hit::NearUnknown => hits += 1,
@@ -293,15 +290,12 @@ impl Verifier {
         if !self.laser_may_stand(&laser) {
             return (0.0, 0.0);
         }
-        let laser_heading = heading(map_from_laser);
         let (mut valid, mut hits, mut strict_hits) = (0usize, 0usize, 0usize);
-        for i in 0..scan.len() {
+        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
             let Some(r) = scan.valid_range(i) else {
                 continue;
             };
             valid += 1;
-            let a = scan.beam_angle(i) + laser_heading;
-            let direction = nalgebra::Vector2::new(a.cos(), a.sin());
             match self.hit(&(laser + direction * r)) {
                 Hit::Strict => (hits, strict_hits) = (hits + 1, strict_hits + 1),
                 Hit::NearUnknown => hits += 1,
@@ -480,9 +474,51 @@ pub struct Decision {
     pub runner_up: Option<usize>,
 }
 
+/// Each beam of `scan` with its unit direction in the map frame for a laser at `laser_heading`: one
+/// `sin_cos` per scan, then a turn by the beam increment per beam (a rounding drift of about 1e-14
+/// over a scan) instead of two trigonometric calls per beam, which were most of a polish's time.
+fn beam_directions(
+    scan: &Scan,
+    laser_heading: f64,
+) -> impl Iterator<Item = (usize, Vector2<f64>)> + '_ {
+    let (sin0, cos0) = (scan.beam_angle(0) + laser_heading).sin_cos();
+    let (sin_step, cos_step) = scan.angle_increment_rad.sin_cos();
+    (0..scan.len()).scan(Vector2::new(cos0, sin0), move |direction, i| {
+        let current = *direction;
+        *direction = Vector2::new(
+            current.x * cos_step - current.y * sin_step,
+            current.x * sin_step + current.y * cos_step,
+        );
+        Some((i, current))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn beam_directions_follow_the_beam_angles() {
+        let scan = Scan {
+            stamp_s: 0.0,
+            angle_min_rad: -std::f64::consts::PI,
+            angle_increment_rad: std::f64::consts::PI / 360.0,
+            range_min_m: 0.1,
+            range_max_m: 30.0,
+            ranges_m: vec![1.0; 720],
+        };
+        let laser_heading = 2.5;
+        let mut count = 0;
+        for (i, direction) in beam_directions(&scan, laser_heading) {
+            let a = scan.beam_angle(i) + laser_heading;
+            assert!(
+                (direction - Vector2::new(a.cos(), a.sin())).norm() < 1e-12,
+                "beam {i}"
+            );
+            count += 1;
+        }
+        assert_eq!(count, 720);
+    }
     use crate::geometry::pose2;
     use crate::map::{Cell, FREE, OCCUPIED, UNKNOWN};
     use rand::{Rng, SeedableRng};
