@@ -32,6 +32,7 @@
 //! got 2 more wrong `auto` answers (86.4 / 1.6 %) and 5 more wrong `cif` ones.
 
 use crate::error::ConfigError;
+use crate::geometry::floor_i64;
 use crate::resample::Polyline;
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
@@ -148,7 +149,9 @@ impl HeadingMask {
 
 /// The bin of a direction modulo 180 degrees.
 fn bin(angle_rad: f64) -> usize {
-    ((angle_rad.rem_euclid(PI) / PI * BINS as f64) as usize).min(BINS - 1)
+    // A floor and an integer remainder, not `f64::rem_euclid` (a libm `fmod` per call: the pair
+    // stage asks for a bin per map pair it reads).
+    floor_i64(angle_rad * (BINS as f64 / PI)).rem_euclid(BINS as i64) as usize
 }
 
 impl WallDirections {
