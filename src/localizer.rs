@@ -59,6 +59,12 @@ pub struct LayeringConfig {
     ///   the third tier (margin 0.2) shut; after 4 iterations that hypothesis's bound was under
     ///   0.27, so it was left behind, the margin became 0.33 and the fast path answered alone. A
     ///   coarse bound does not bound the refined score, and the tiers read margins of 0.2-0.25.
+    ///   (`abandon_after_iterations` now stops such refinements only 0.5 under the best bound,
+    ///   after 8 iterations, and keeps them as candidates.)
+    /// - 4 + 1 instead of 10 + 2 (2026-12-18, afternoon; every 2nd localizable query of the five
+    ///   logs, 1225, and the whole cases, 396): the fast path 0.6-0.7x, `auto` 1041 right / 25
+    ///   wrong on the logs against 1023 / 16 (1036 / 23 with the ICP phases and the abandonment),
+    ///   the corridor's 180-degree and repeated-room twins never refined.
     ///   Offline, on the cases' queries, a band wide enough to keep every hypothesis that ends
     ///   within 0.3 of the best would finish 47 % of them (0.4 after 6 iterations) to 58 % (0.5
     ///   after 8). Of the 12 refined poses only 5-8 % end within 1-10 cm of an earlier one, so

@@ -110,7 +110,9 @@ pub struct TriangleConfig {
     /// nearest 10 (8) of the 16, triangles from all (2026-12-18, the whole cases): the hypotheses in
     /// 0.6-0.75x (0.55-0.6x) the time in a run beside another job, but `cif` Intel 254 right / 12
     /// wrong (252 / 11) and ACES 80 / 3 (78 / 4) against 258 / 11 and 81 / 3, `auto` Intel 279 / 4
-    /// (280 / 3) and ACES 86 / 1 against 280 / 3 and 87 / 1.
+    /// (280 / 3) and ACES 86 / 1 against 280 / 3 and 87 / 1. Pairs from the nearest 12 (10),
+    /// triangles from the nearest 10 (2026-12-18, afternoon, the whole cases, `cif`): Intel 259 /
+    /// 9 (259 / 10) and ACES 79 / 1 (80 / 1) against 262 / 8 and 82 / 1, for a median 0.9x.
     pub max_scan_keypoints: usize,
     /// Whether matched triangles propose hypotheses. Default true.
     pub use_triangles: bool,
@@ -139,6 +141,8 @@ pub struct TriangleConfig {
     /// (2026-12-18, the whole cases): hypotheses 0.6-0.75x, the fast path's median 0.8-0.9x, but
     /// `auto` went from 279 right / 3 wrong (Intel) and 87 / 0 (ACES) to 279 / 4 and 87 / 1 (279 / 3
     /// and 86 / 2), `cif` on ACES from 0 to 4 wrong: the low-scored matches carry support too.
+    /// 0.4 again with the ICP phases (2026-12-18, afternoon): every 2nd query of the five logs
+    /// (1225) `auto` 1019 / 19 against 1023 / 19, the whole cases 365 / 3 against 368 / 2.
     pub min_pair_score: f64,
     /// A proposal scoring below this (the mean histogram intersection of its descriptor pairs) adds
     /// its vote and support to the first cluster within the tolerances that a better proposal
