@@ -102,8 +102,9 @@ pub struct TriangleConfig {
     /// had half the triangles of 4000 or 20000 at the same recall).
     ///
     /// 400 against 1000 (2026-12-18, with triangles from the nearest 10 scan keypoints, one
-    /// thread): the hypotheses on the cases' queries about 0.9x, indexing 0.9x (freiburg-campus
-    /// 22.3 -> 20.0 s, ACES 3.2 -> 2.9 s), 0.4x the triangles in memory; every 2nd localizable
+    /// thread): indexing 0.9x (freiburg-campus 22.3 -> 20.0 s, ACES 3.2 -> 2.9 s), 0.4x the
+    /// triangles in memory, the fast path's median unchanged within the noise (three alternating
+    /// runs of 240 queries); every 2nd localizable
     /// query of the five logs (1225) `auto` 1023 right / 19 wrong -> 1021 / 18, `cif` 931 / 42 ->
     /// 927 / 40; the whole cases (396) the same counts for both (`auto` 368 / 2, `cif` 344 / 9).
     pub max_triangles_per_view: usize,
