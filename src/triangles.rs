@@ -98,15 +98,16 @@ pub struct TriangleConfig {
     /// 95 / 92 / 88 of them instead of 101.
     pub direction_tolerance_rad: f64,
     /// Map triangles: at most this many triangles per viewpoint, taken from its keypoints nearest the
-    /// viewpoint (a real scan sees mostly near keypoints). Bounds the index. Default 400 (Intel: 1000
-    /// had half the triangles of 4000 or 20000 at the same recall).
+    /// viewpoint (a real scan sees mostly near keypoints). Bounds the index. Default 1000 (Intel: half the
+    /// triangles of 4000 or 20000 at the same recall).
     ///
-    /// 400 against 1000 (2026-12-18, with triangles from the nearest 10 scan keypoints, one
-    /// thread): indexing 0.9x (freiburg-campus 22.3 -> 20.0 s, ACES 3.2 -> 2.9 s), 0.4x the
-    /// triangles in memory, the fast path's median unchanged within the noise (three alternating
-    /// runs of 240 queries); every 2nd localizable
-    /// query of the five logs (1225) `auto` 1023 right / 19 wrong -> 1021 / 18, `cif` 931 / 42 ->
-    /// 927 / 40; the whole cases (396) the same counts for both (`auto` 368 / 2, `cif` 344 / 9).
+    /// 400 (2026-12-18, with triangles from the nearest 10 scan keypoints, one thread): indexing
+    /// 0.9x (freiburg-campus 22.3 -> 20.0 s, ACES 3.2 -> 2.9 s), 0.4x the triangles in memory, the
+    /// fast path's median unchanged within the noise (three alternating runs of 240 queries), the
+    /// report's 422 outcomes unchanged and every 2nd log query (1225) `auto` 1023 right / 19 wrong
+    /// -> 1021 / 18; but the triangles alone then put a pose within 0.3 m / 3 degrees of the truth
+    /// among the hypotheses for 64 % of the Intel case's queries instead of 76 % (first for 59 %
+    /// instead of 67 %): the paper's stage loses what the pairs make up for. Not taken.
     pub max_triangles_per_view: usize,
     /// Query: at most this many scan keypoints (the nearest to the laser) form triangles and pairs; bounds
     /// the cubic number of scan triangles. Default 16: scans with more keypoints are the easy ones, yet
@@ -193,7 +194,7 @@ impl Default for TriangleConfig {
             max_side_m: 15.0,
             side_tolerance_m: 0.2,
             direction_tolerance_rad: 20f64.to_radians(),
-            max_triangles_per_view: 400,
+            max_triangles_per_view: 1000,
             max_scan_keypoints: 16,
             use_triangles: true,
             max_triangle_keypoints: 10,
