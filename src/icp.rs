@@ -423,16 +423,18 @@ impl IcpMap {
         let mut converged = false;
         let mut iterations = 0;
         let mut last = None;
-        let mut approximate = self.lookup.is_some() && c.approximate_until_m > 0.0;
+        // The lookup grid while the approximate phase lasts.
+        let mut approximate = self.lookup.as_ref().filter(|_| c.approximate_until_m > 0.0);
         // The cost per residual of the last 4 iterations of this phase at the final distance.
         let mut costs = [0.0; 4];
         let mut counted = 0;
         for _ in 0..c.max_iterations {
             iterations += 1;
-            let step = if approximate {
-                self.linearize_approximate(scan_points, scan_features, &x, max_distance)
-            } else {
-                self.linearize(scan_points, scan_features, &x, max_distance)
+            let step = match approximate {
+                Some(lookup) => {
+                    self.linearize_approximate(lookup, scan_points, scan_features, &x, max_distance)
+                }
+                None => self.linearize(scan_points, scan_features, &x, max_distance),
             };
             if step.correspondences < c.min_correspondences {
                 return None;
@@ -460,9 +462,9 @@ impl IcpMap {
             max_distance = (max_distance * c.distance_decay).max(c.final_max_distance_m);
             let small =
                 |limit_m: f64, limit_rad: f64| dx.xy().norm() < limit_m && dx.z.abs() < limit_rad;
-            if approximate {
+            if approximate.is_some() {
                 if stalled || small(c.approximate_until_m, c.approximate_until_m) {
-                    approximate = false;
+                    approximate = None;
                     counted = 0;
                 }
             } else if stalled || small(c.converged_translation_m, c.converged_rotation_rad) {
@@ -515,18 +517,18 @@ impl IcpMap {
     }
 
     /// [`Self::linearize`] with each point's correspondence the map point nearest to the centre of
-    /// its lookup cell (one read of the cell, one of the packed point and normal).
+    /// its `lookup` cell (one read of the cell, one of the packed point and normal). The two loops
+    /// stay apart: merged, the rotated point is formed in one order for both, which moved the
+    /// committed report's poses by about 1e-16 (no outcome); merge them with a report regeneration.
     fn linearize_approximate(
         &self,
+        lookup: &NearestLookup,
         scan_points: &[Point2<f64>],
         scan_features: &[Feature],
         x: &Vector3<f64>,
         max_distance: f64,
     ) -> Linearization {
         let c = &self.config;
-        let Some(lookup) = &self.lookup else {
-            return self.linearize(scan_points, scan_features, x, max_distance);
-        };
         let (sin, cos) = x.z.sin_cos();
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
@@ -1031,16 +1033,7 @@ mod tests {
         let icp = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
         let truth = pose2(3.0, 1.5, 0.7);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        // The scan: every third wall point seen from the true pose, with 1 cm noise, in the laser frame.
-        let scan: Vec<Point2<f64>> = map_points
-            .iter()
-            .step_by(3)
-            .map(|p| {
-                let noisy =
-                    p + Vector2::new(rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01));
-                truth.inverse_transform_point(&noisy)
-            })
-            .collect();
+        let scan = noisy_scan(&map_points, &truth, &mut rng);
         for _ in 0..10 {
             let start = pose2(
                 truth.translation.x + rng.random_range(-0.3..0.3),
@@ -1056,9 +1049,13 @@ mod tests {
         }
     }
 
-    /// The scan of [`walls`] seen from `truth`, every third point with 1 cm of noise (laser frame).
-    fn noisy_scan(map_points: &[Point2<f64>], truth: &Pose2, seed: u64) -> Vec<Point2<f64>> {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    /// The scan of [`walls`] seen from `truth`: every third wall point, with 1 cm of noise drawn
+    /// from `rng`, in the laser frame.
+    fn noisy_scan(
+        map_points: &[Point2<f64>],
+        truth: &Pose2,
+        rng: &mut impl Rng,
+    ) -> Vec<Point2<f64>> {
         map_points
             .iter()
             .step_by(3)
@@ -1081,7 +1078,11 @@ mod tests {
         let phased = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
         let exact = IcpMap::new(map_points.clone(), vec![], exact_config).unwrap();
         let truth = pose2(3.0, 1.5, 0.7);
-        let scan = noisy_scan(&map_points, &truth, 5);
+        let scan = noisy_scan(
+            &map_points,
+            &truth,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(5),
+        );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
         for _ in 0..10 {
             let start = pose2(
@@ -1105,7 +1106,11 @@ mod tests {
         let map_points = walls();
         let icp = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
         let truth = pose2(3.0, 1.5, 0.7);
-        let scan = noisy_scan(&map_points, &truth, 7);
+        let scan = noisy_scan(
+            &map_points,
+            &truth,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(7),
+        );
         let start = pose2(3.25, 1.3, 0.64);
         let mut asked = Vec::new();
         let stopped = icp

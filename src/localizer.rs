@@ -630,8 +630,8 @@ impl MapIndex {
             self.settle(scan, &mut candidates);
             // The fast path answers alone when it is confident and the best's keypoints agree.
             let confident = || {
-                self.confident(&candidates, stats.keypoints)
-                    && self.decide_strictly(&candidates).best.is_some_and(|i| {
+                self.confident_best(&candidates, stats.keypoints)
+                    .is_some_and(|i| {
                         self.keypoints_agree(&scan_features, &candidates[i].map_from_laser)
                     })
             };
@@ -915,34 +915,46 @@ impl MapIndex {
         reached_by(PathName::Cif) && reached_by(PathName::Bnb)
     }
 
-    /// Whether the fast path's best verified candidate is good enough to skip the fallback.
+    /// [`confident_best`](Self::confident_best) as a yes or no.
+    #[cfg(test)]
     fn confident(&self, candidates: &[Candidate], scan_keypoints: usize) -> bool {
+        self.confident_best(candidates, scan_keypoints).is_some()
+    }
+
+    /// The fast path's best verified candidate (an index into `candidates`, by the strict
+    /// decision) when it is good enough to skip the fallback: `localized` and one of the accept
+    /// tiers holds.
+    fn confident_best(&self, candidates: &[Candidate], scan_keypoints: usize) -> Option<usize> {
         let tiers = &self.layering.accept_tiers;
         if tiers.iter().all(|t| scan_keypoints < t.min_keypoints) {
-            return false;
+            return None;
         }
         let decision = self.decide_strictly(candidates);
-        let Some(best) = decision.best else {
-            return false;
-        };
+        let best = decision.best?;
         let best_score = candidates[best].score.strict_score;
         let runner = decision
             .runner_up
             .map_or(0.0, |i| candidates[i].score.strict_score);
         let margin = best_score - runner;
-        decision.status == Status::Localized
+        let accepted = decision.status == Status::Localized
             && tiers.iter().any(|t| {
                 scan_keypoints >= t.min_keypoints
                     && best_score >= t.min_score
                     && margin >= t.min_margin
-            })
+            });
+        accepted.then_some(best)
     }
 
     /// Whether `map_from_laser` puts enough of the scan's keypoints on map keypoints (see
     /// `LayeringConfig::min_keypoint_agreement`); true for scans with too few keypoints to tell.
     fn keypoints_agree(&self, scan_features: &[Feature], map_from_laser: &Pose2) -> bool {
-        self.keypoint_agreement(scan_features, map_from_laser)
-            .is_none_or(|share| share >= self.layering.min_keypoint_agreement)
+        self.agreement_suffices(self.keypoint_agreement(scan_features, map_from_laser))
+    }
+
+    /// The rule of `LayeringConfig::min_keypoint_agreement` on a measured share (`None`: too few
+    /// keypoints to tell, or the check is off).
+    fn agreement_suffices(&self, share: Option<f64>) -> bool {
+        share.is_none_or(|share| share >= self.layering.min_keypoint_agreement)
     }
 
     /// The share of the scan's keypoints that `map_from_laser` puts on map keypoints, `None` when
@@ -978,9 +990,7 @@ impl MapIndex {
             .best
             .and_then(|i| self.keypoint_agreement(scan_features, &candidates[i].map_from_laser));
         if decision.status == Status::Localized
-            && stats
-                .keypoint_agreement
-                .is_some_and(|share| share < self.layering.min_keypoint_agreement)
+            && !self.agreement_suffices(stats.keypoint_agreement)
         {
             decision.status = Status::NotFound;
         }

@@ -886,12 +886,13 @@ impl MapFeatures {
         });
         used.truncate(c.max_scan_keypoints);
         // Triangles from the nearest `max_triangle_keypoints` of them only.
-        let mut in_triangles = vec![false; scan_descriptors.len()];
-        for &i in used.iter().take(c.max_triangle_keypoints) {
-            in_triangles[i] = true;
-        }
+        let mut corners: Vec<usize> = used
+            .iter()
+            .copied()
+            .take(c.max_triangle_keypoints)
+            .collect();
+        corners.sort_unstable();
         used.sort_unstable();
-        let corners: Vec<usize> = used.iter().copied().filter(|&i| in_triangles[i]).collect();
         stats.scan_keypoints = used.len();
         let point = |i: usize| scan_descriptors[i].keypoint.position_m;
         let dir = |i: usize| scan_descriptors[i].keypoint.direction_rad;
