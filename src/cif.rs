@@ -113,6 +113,21 @@ pub fn histogram_intersection(a: &[f64; DESCRIPTOR_LEN], b: &[f64; DESCRIPTOR_LE
     ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3])) / 4.0
 }
 
+/// [`histogram_intersection`] in single precision (eight lanes): the fast path's matching scores
+/// tens of thousands of keypoint pairs per scan, and the map side's histograms in `f32` take half
+/// the memory reads. Within 1e-6 of the double-precision value.
+pub fn histogram_intersection_f32(a: &[f32; DESCRIPTOR_LEN], b: &[f32; DESCRIPTOR_LEN]) -> f64 {
+    let mut lanes = [0.0f32; 8];
+    for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
+        for k in 0..8 {
+            lanes[k] += x[k].min(y[k]);
+        }
+    }
+    let sum = ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3]))
+        + ((lanes[4] + lanes[5]) + (lanes[6] + lanes[7]));
+    f64::from(sum) / 4.0
+}
+
 /// Squared Euclidean distance `C = sum_k (a_k - b_k)^2` [-] (paper, Sec. 3.5), in `[0, 8]`.
 pub fn squared_distance(a: &[f64; DESCRIPTOR_LEN], b: &[f64; DESCRIPTOR_LEN]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
@@ -341,6 +356,32 @@ mod tests {
         assert_eq!(icp_weight(0.5, 1e-6), 2.0);
         assert!(icp_weight(0.0, 0.0).is_finite());
         assert_eq!(icp_weight(f64::NAN, 1e-6), 0.0);
+    }
+
+    #[test]
+    fn single_precision_intersection_agrees_with_double() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut histograms = || {
+            let mut h = [0.0f64; DESCRIPTOR_LEN];
+            for block in h.chunks_exact_mut(BINS) {
+                let raw: Vec<f64> = (0..BINS).map(|_| rng.random_range(0.0..1.0)).collect();
+                let total: f64 = raw.iter().sum();
+                for (v, r) in block.iter_mut().zip(&raw) {
+                    *v = r / total;
+                }
+            }
+            h
+        };
+        for _ in 0..1000 {
+            let (a, b) = (histograms(), histograms());
+            let exact = histogram_intersection(&a, &b);
+            let single = histogram_intersection_f32(&a.map(|v| v as f32), &b.map(|v| v as f32));
+            assert!((exact - single).abs() < 1e-6, "{exact} {single}");
+        }
+        let a = histograms();
+        let a32 = a.map(|v| v as f32);
+        assert!((histogram_intersection_f32(&a32, &a32) - 1.0).abs() < 1e-6);
     }
 
     #[test]

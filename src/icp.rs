@@ -114,6 +114,23 @@ pub struct IcpConfig {
     /// margin (0.08 -> 0.09 and the like). The point's cell alone for every iteration (2026-12-15)
     /// had made 6 more answers of every 5th query wrong: the exact phase is what keeps them.
     pub approximate_until_m: f64,
+    /// The approximate phase aligns every `approximate_stride`-th scan point (their dense terms
+    /// weighted by the stride, so the keypoint pairs keep their share); the exact phase aligns
+    /// them all. 1 uses every point. Default 2.
+    ///
+    /// Measured 2026-12-18 (evening) against 1: refinement 0.85x on the cases' queries (`cif`,
+    /// one thread). Answers moved both ways at the margin: every 2nd localizable query of the five
+    /// logs (1225) `auto` 1023 right / 19 wrong -> 1031 / 20, `cif` 931 / 42 -> 934 / 44; the
+    /// whole cases (396) `auto` 368 / 2 -> 364 / 3, `cif` 344 / 9 -> 343 / 9. The new wrong ones sit
+    /// at margins of 0.08-0.15 or, for Intel case query 66, on the 3-degree line (2.8 -> 3.2
+    /// degrees off, the same place).
+    ///
+    /// Also tried then: skipping the exact phase of a refinement whose bound at the approximate
+    /// phase's end was 0.15 under the best bound so far (refinement 0.92x). It turned 3
+    /// abstentions of the logs' queries wrong (freiburg-079 400 and 1306, Intel 118): the skipped
+    /// one was the twin whose exact phase would have kept the margin at 0.01-0.07, and the bound
+    /// it was compared with is the best's bound, not its score. Not adopted.
+    pub approximate_stride: usize,
     /// A phase (approximate, then exact) ends when the cost per residual, at the final
     /// correspondence distance, changed by less than this share over the last 3 iterations: the
     /// pose then slides millimetres per iteration over a flat cost (the lookup's nearest points
@@ -150,6 +167,7 @@ impl Default for IcpConfig {
             max_lookup_cells: 100_000_000,
             scan_voxel_m: 0.0,
             approximate_until_m: 1e-3,
+            approximate_stride: 2,
             stall_cost_change: 0.01,
         }
     }
@@ -213,6 +231,12 @@ impl IcpConfig {
             return Err(ConfigError {
                 field: "feature_gain",
                 message: format!("must be 0 or more, got {}", self.feature_gain),
+            });
+        }
+        if self.approximate_stride == 0 {
+            return Err(ConfigError {
+                field: "approximate_stride",
+                message: "must be at least 1".into(),
             });
         }
         if self.max_iterations == 0 {
@@ -532,7 +556,8 @@ impl IcpMap {
         let (sin, cos) = x.z.sin_cos();
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
-        for p in scan_points {
+        let stride = c.approximate_stride.max(1);
+        for p in scan_points.iter().step_by(stride) {
             let rp = Vector2::new(cos * p.x - sin * p.y, sin * p.x + cos * p.y);
             let q = Point2::new(rp.x + x.x, rp.y + x.y);
             let Some(nearest) = lookup.own(&q) else {
@@ -545,6 +570,9 @@ impl IcpMap {
             }
             let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
             out.add_point(&error, &rp, normal, c);
+        }
+        if stride > 1 {
+            out.scale_dense(stride);
         }
         self.add_features(scan_features, x, &mut out);
         out
@@ -635,7 +663,8 @@ struct NearestLookup {
     /// normal, 1.13x over five alternating runs in which the unchanged hypotheses also took 1.12x;
     /// a copy of each list's points beside its indices, 1.06-1.15x over three, 2026-12-18. Two
     /// thirds of the lookups on the cases' queries read a list: of 2 points for 29 %, 3 for 16 %,
-    /// 4 or more for 22 %.)
+    /// 4 or more for 22 %. Storing both grids in 4 x 4-cell tiles, one cache line each, gave the
+    /// same answers with no measurable gain over two alternating runs, 2026-12-18.)
     neighbourhood: Vec<u32>,
     /// Per cell, the point nearest to its centre (`u32::MAX` beyond the padding): the approximate
     /// phase's correspondence ([`IcpConfig::approximate_until_m`]), at most half a cell diagonal
@@ -936,6 +965,18 @@ impl Linearization {
         self.residual_count += 1;
     }
 
+    /// The dense terms of a subsample of every `stride`-th point, counted as the whole set's.
+    fn scale_dense(&mut self, stride: usize) {
+        let s = stride as f64;
+        self.hessian *= s;
+        self.gradient *= s;
+        self.weighted_squared_residuals *= s;
+        self.squared_residuals *= s;
+        self.correspondences *= stride;
+        self.inliers *= stride;
+        self.residual_count *= stride;
+    }
+
     /// One dense correspondence: `error` from the map point to the transformed scan point, `rp`
     /// the rotated scan point (without the translation); point-to-plane along the map point's
     /// normal, point-to-point where it has none.
@@ -1075,7 +1116,6 @@ mod tests {
             stall_cost_change: 0.0,
             ..IcpConfig::default()
         };
-        let phased = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
         let exact = IcpMap::new(map_points.clone(), vec![], exact_config).unwrap();
         let truth = pose2(3.0, 1.5, 0.7);
         let scan = noisy_scan(
@@ -1083,22 +1123,44 @@ mod tests {
             &truth,
             &mut rand_chacha::ChaCha8Rng::seed_from_u64(5),
         );
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
-        for _ in 0..10 {
-            let start = pose2(
-                truth.translation.x + rng.random_range(-0.3..0.3),
-                truth.translation.y + rng.random_range(-0.3..0.3),
-                truth.rotation.angle() + rng.random_range(-0.08..0.08),
-            );
-            let a = phased.refine(&scan, &[], &start).unwrap();
-            let b = exact.refine(&scan, &[], &start).unwrap();
-            let (dt, dr) = pose_error(&a.map_from_laser, &b.map_from_laser);
-            assert!(
-                dt < 0.005 && dr < 0.002,
-                "from {start:?}: {dt} m {dr} rad apart"
-            );
-            assert!(a.converged && b.converged);
+        // Every point, and every 2nd and 3rd, in the approximate phase.
+        for stride in [1, 2, 3] {
+            let config = IcpConfig {
+                approximate_stride: stride,
+                ..IcpConfig::default()
+            };
+            let phased = IcpMap::new(map_points.clone(), vec![], config).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+            for _ in 0..10 {
+                let start = pose2(
+                    truth.translation.x + rng.random_range(-0.3..0.3),
+                    truth.translation.y + rng.random_range(-0.3..0.3),
+                    truth.rotation.angle() + rng.random_range(-0.08..0.08),
+                );
+                let a = phased.refine(&scan, &[], &start).unwrap();
+                let b = exact.refine(&scan, &[], &start).unwrap();
+                let (dt, dr) = pose_error(&a.map_from_laser, &b.map_from_laser);
+                assert!(
+                    dt < 0.005 && dr < 0.002,
+                    "stride {stride} from {start:?}: {dt} m {dr} rad apart"
+                );
+                assert!(a.converged && b.converged);
+            }
         }
+    }
+
+    #[test]
+    fn a_zero_approximate_stride_is_refused() {
+        let err = IcpMap::new(
+            walls(),
+            vec![],
+            IcpConfig {
+                approximate_stride: 0,
+                ..IcpConfig::default()
+            },
+        )
+        .unwrap_err();
+        assert_eq!(err.field, "approximate_stride");
     }
 
     #[test]

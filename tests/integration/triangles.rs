@@ -152,7 +152,8 @@ fn planted_triangle_is_found_with_its_correspondences_and_its_mirror_is_not() {
         let mut corr = best.correspondences.clone();
         corr.sort_unstable();
         assert_eq!(corr, vec![(0, 2), (1, 0), (2, 1)], "trial {trial}");
-        assert!((best.score - 1.0).abs() < 1e-12);
+        // Equal descriptors intersect fully (in single precision, see `histogram_intersection_f32`).
+        assert!((best.score - 1.0).abs() < 1e-6);
 
         // The mirror image: same side lengths, reversed orientation, mirrored directions.
         let mirrored: Vec<Descriptor> = scan
