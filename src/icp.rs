@@ -541,9 +541,8 @@ impl IcpMap {
     }
 
     /// [`Self::linearize`] with each point's correspondence the map point nearest to the centre of
-    /// its `lookup` cell (one read of the cell, one of the packed point and normal). The two loops
-    /// stay apart: merged, the rotated point is formed in one order for both, which moved the
-    /// committed report's poses by about 1e-16 (no outcome); merge them with a report regeneration.
+    /// its `lookup` cell (one read of the cell, one of the packed point and normal), over every
+    /// `approximate_stride`-th point.
     fn linearize_approximate(
         &self,
         lookup: &NearestLookup,
@@ -552,25 +551,12 @@ impl IcpMap {
         x: &Vector3<f64>,
         max_distance: f64,
     ) -> Linearization {
-        let c = &self.config;
-        let (sin, cos) = x.z.sin_cos();
-        let mut out = Linearization::default();
-        let max_d2 = max_distance * max_distance;
-        let stride = c.approximate_stride.max(1);
-        for p in scan_points.iter().step_by(stride) {
-            let rp = Vector2::new(cos * p.x - sin * p.y, sin * p.x + cos * p.y);
-            let q = Point2::new(rp.x + x.x, rp.y + x.y);
-            let Some(nearest) = lookup.own(&q) else {
-                continue;
-            };
-            let [px, py, nx, ny] = self.packed[nearest];
-            let error = Vector2::new(q.x - px as f64, q.y - py as f64);
-            if error.norm_squared() > max_d2 {
-                continue;
-            }
+        let stride = self.config.approximate_stride.max(1);
+        let mut out = self.linearize_points(scan_points, stride, x, max_distance, |q| {
+            let [px, py, nx, ny] = self.packed[lookup.own(q)?];
             let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
-            out.add_point(&error, &rp, normal, c);
-        }
+            Some((Point2::new(px as f64, py as f64), normal))
+        });
         if stride > 1 {
             out.scale_dense(stride);
         }
@@ -585,25 +571,40 @@ impl IcpMap {
         x: &Vector3<f64>,
         max_distance: f64,
     ) -> Linearization {
+        let mut out = self.linearize_points(scan_points, 1, x, max_distance, |q| {
+            let nearest = self.nearest_point(q)?;
+            Some((self.points[nearest], self.normals[nearest]))
+        });
+        self.add_features(scan_features, x, &mut out);
+        out
+    }
+
+    /// The dense terms of every `stride`-th scan point at pose `x`, each with the map point and
+    /// normal `correspondence` gives for its transformed position (dropped beyond `max_distance`).
+    fn linearize_points(
+        &self,
+        scan_points: &[Point2<f64>],
+        stride: usize,
+        x: &Vector3<f64>,
+        max_distance: f64,
+        correspondence: impl Fn(&Point2<f64>) -> Option<(Point2<f64>, Option<Vector2<f64>>)>,
+    ) -> Linearization {
         let c = &self.config;
         let (sin, cos) = x.z.sin_cos();
-        let transform =
-            |p: &Point2<f64>| Point2::new(cos * p.x - sin * p.y + x.x, sin * p.x + cos * p.y + x.y);
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
-        for p in scan_points {
-            let q = transform(p);
-            let Some(nearest) = self.nearest_point(&q) else {
+        for p in scan_points.iter().step_by(stride) {
+            let rp = Vector2::new(cos * p.x - sin * p.y, sin * p.x + cos * p.y);
+            let q = Point2::new(rp.x + x.x, rp.y + x.y);
+            let Some((target, normal)) = correspondence(&q) else {
                 continue;
             };
-            let error = q - self.points[nearest];
+            let error = q - target;
             if error.norm_squared() > max_d2 {
                 continue;
             }
-            let rp = Vector2::new(q.x - x.x, q.y - x.y);
-            out.add_point(&error, &rp, self.normals[nearest], c);
+            out.add_point(&error, &rp, normal, c);
         }
-        self.add_features(scan_features, x, &mut out);
         out
     }
 
