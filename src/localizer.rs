@@ -14,7 +14,7 @@ use crate::map::OccupancyGrid;
 use crate::resample::{ResampleConfig, Resampler};
 use crate::scan::Scan;
 use crate::triangles::{Hypothesis, MapFeatures, TriangleConfig};
-use crate::verify::{Decision, PoseScore, Status, Verifier, VerifyConfig};
+use crate::verify::{Decision, PoseScore, ScoreProgress, Status, Verifier, VerifyConfig};
 use nalgebra::{Matrix3, Point2};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -512,9 +512,12 @@ struct ScanInputs {
 struct Candidate {
     map_from_laser: Pose2,
     /// The verifier's score once `settled`; before, only `score.score` and `score.strict_score`
-    /// are set, to upper bounds of them ([`Verifier::score_bounds`]).
+    /// are set, to upper bounds of them ([`Verifier::score_bounds`], then
+    /// [`Verifier::score_of`] as `progress` traces).
     score: PoseScore,
     settled: bool,
+    /// The full score under way (`None` until begun).
+    progress: Option<ScoreProgress>,
     method: PathName,
     covariance: Option<Matrix3<f64>>,
 }
@@ -742,19 +745,14 @@ impl MapIndex {
             else {
                 continue;
             };
-            let (bound, strict_bound) = self.verifier.score_bounds(scan, &refined.map_from_laser);
-            best_bound = best_bound.max(bound);
+            let progress = self.verifier.start_score(scan, &refined.map_from_laser);
+            let bounds = self.verifier.score_of(&progress);
+            best_bound = best_bound.max(bounds.score);
             out.push(Candidate {
                 map_from_laser: refined.map_from_laser,
-                score: PoseScore {
-                    hit_fraction: 0.0,
-                    through_wall_fraction: 0.0,
-                    laser_in_free_space: false,
-                    score: bound,
-                    strict_hit_fraction: 0.0,
-                    strict_score: strict_bound,
-                },
+                score: bounds,
                 settled: false,
+                progress: Some(progress),
                 method,
                 covariance: refined.covariance,
             });
@@ -837,9 +835,13 @@ impl MapIndex {
     }
 
     /// Verifies lazily: the full score (whose sphere tracing through free space is most of
-    /// verification's time) only for candidates that become the best or its runner-up. The others
-    /// keep an upper bound that no exact score exceeds, so the decision, the margin and every score
-    /// reported are those over exact scores (ties included: the bound never falls below its score).
+    /// verification's time) only for candidates that become the best or its runner-up, traced a
+    /// share of the beams at a time ([`Verifier::trace_next`]) so that one whose bound falls below
+    /// the others' is left part-traced. The others keep an upper bound that no exact score
+    /// exceeds, so the decision, the margin and every score reported are those over exact scores
+    /// (ties included: the bound never falls below its score). Tracing in four phases instead of
+    /// whole scores (2026-12-18): the same answers, the time after refinement 0.75-0.8x on the
+    /// cases' queries.
     fn settle(&self, scan: &Scan, candidates: &mut [Candidate]) {
         loop {
             let (decision, strict) = (self.decide(candidates), self.decide_strictly(candidates));
@@ -854,8 +856,16 @@ impl MapIndex {
             .find(|&i| !candidates[i].settled) else {
                 return;
             };
-            candidates[i].score = self.verifier.score(scan, &candidates[i].map_from_laser);
-            candidates[i].settled = true;
+            // One phase of the tracing at a time: the bound falls as it goes, and the decision
+            // may turn to another candidate before this one is complete.
+            let candidate = &mut candidates[i];
+            let pose = candidate.map_from_laser;
+            let progress = candidate
+                .progress
+                .get_or_insert_with(|| self.verifier.start_score(scan, &pose));
+            self.verifier.trace_next(scan, &pose, progress);
+            candidate.score = self.verifier.score_of(progress);
+            candidate.settled = progress.is_complete();
         }
     }
 
@@ -1135,6 +1145,7 @@ mod tests {
                 strict_score: score,
             },
             settled: true,
+            progress: None,
             method,
             covariance: None,
         }
@@ -1189,6 +1200,7 @@ mod tests {
                     map_from_laser: *p,
                     score: index.verifier.score(&scan, p),
                     settled: true,
+                    progress: None,
                     method: method(k),
                     covariance: None,
                 })
@@ -1205,6 +1217,7 @@ mod tests {
                             ..c.score
                         },
                         settled: false,
+                        progress: None,
                         ..c.clone()
                     }
                 })
@@ -1240,6 +1253,7 @@ mod tests {
             map_from_laser: off,
             score: index.verifier.score(&scan, &off),
             settled: true,
+            progress: None,
             method: PathName::Cif,
             covariance: None,
         };

@@ -14,6 +14,34 @@ use crate::scan::Scan;
 use nalgebra::{Point2, Vector2};
 use serde::{Deserialize, Serialize};
 
+/// Phases of [`Verifier::trace_next`]: a full score traces the beams in this many interleaved
+/// shares. Of the 3391 full scores the fast path's lazy verification took on the cases' 396
+/// queries (2026-12-18), 2508 only showed that a candidate was neither the best nor the
+/// runner-up; a part of the tracing often shows it.
+pub const TRACE_PHASES: usize = 4;
+
+/// A [`Verifier::score`] in progress: the endpoints' counts (exact) and the beams through walls
+/// found in the phases traced so far.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ScoreProgress {
+    valid: usize,
+    hits: usize,
+    strict_hits: usize,
+    /// Beams long enough to be traced.
+    checked: usize,
+    /// Beams through an occupied cell among those traced.
+    through: usize,
+    laser_in_free_space: bool,
+    traced_phases: usize,
+}
+
+impl ScoreProgress {
+    /// Whether every phase is traced: the score is exact.
+    pub fn is_complete(&self) -> bool {
+        self.traced_phases == TRACE_PHASES
+    }
+}
+
 /// Settings of verification and of the decision.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -216,26 +244,66 @@ impl Verifier {
 
     /// Scores `map_from_laser` for `scan`.
     pub fn score(&self, scan: &Scan, map_from_laser: &Pose2) -> PoseScore {
+        let mut progress = self.start_score(scan, map_from_laser);
+        while !progress.is_complete() {
+            self.trace_next(scan, map_from_laser, &mut progress);
+        }
+        self.score_of(&progress)
+    }
+
+    /// [`score`](Self::score) begun: the endpoints counted, no beam traced yet. The score is then
+    /// completed phase by phase ([`trace_next`](Self::trace_next)), and [`score_of`](Self::score_of)
+    /// gives an upper bound of it in between (exact once complete): a candidate that cannot win
+    /// is set aside after a part of the tracing.
+    pub fn start_score(&self, scan: &Scan, map_from_laser: &Pose2) -> ScoreProgress {
         let c = &self.config;
         let laser = Point2::from(map_from_laser.translation.vector);
-        let laser_in_free_space = self.laser_may_stand(&laser);
-        let (mut valid, mut hits, mut checked, mut through) = (0usize, 0usize, 0usize, 0usize);
-        let mut strict_hits = 0usize;
-        let step_min = 0.5 * self.grid.resolution_m();
+        let mut progress = ScoreProgress {
+            laser_in_free_space: self.laser_may_stand(&laser),
+            ..ScoreProgress::default()
+        };
         for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
             let Some(r) = scan.valid_range(i) else {
                 continue;
             };
-            valid += 1;
+            progress.valid += 1;
             match self.hit(&(laser + direction * r)) {
-                Hit::Strict => (hits, strict_hits) = (hits + 1, strict_hits + 1),
-                Hit::NearUnknown => hits += 1,
+                Hit::Strict => {
+                    progress.hits += 1;
+                    progress.strict_hits += 1;
+                }
+                Hit::NearUnknown => progress.hits += 1,
                 Hit::Miss => {}
             }
+            if r <= c.max_check_range_m && r > c.through_wall_margin_m {
+                progress.checked += 1;
+            }
+        }
+        progress
+    }
+
+    /// Traces the next of the [`TRACE_PHASES`] interleaved shares of the beams (beam `i` in phase
+    /// `i % TRACE_PHASES`) for beams that pass through an occupied cell. Nothing once complete.
+    pub fn trace_next(&self, scan: &Scan, map_from_laser: &Pose2, progress: &mut ScoreProgress) {
+        if progress.is_complete() {
+            return;
+        }
+        let c = &self.config;
+        let phase = progress.traced_phases;
+        progress.traced_phases += 1;
+        let laser = Point2::from(map_from_laser.translation.vector);
+        let resolution = self.grid.resolution_m();
+        let step_min = 0.5 * resolution;
+        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
+            if i % TRACE_PHASES != phase {
+                continue;
+            }
+            let Some(r) = scan.valid_range(i) else {
+                continue;
+            };
             if r > c.max_check_range_m || r <= c.through_wall_margin_m {
                 continue;
             }
-            checked += 1;
             // Sphere tracing on the distance field: a step of (distance - one cell) cannot jump over an
             // occupied cell, so the march is exact to a cell and takes few steps in open space.
             let stop = r - c.through_wall_margin_m;
@@ -243,29 +311,35 @@ impl Verifier {
             while t < stop {
                 match self.distances.at_point(&(laser + direction * t)) {
                     Some(0.0) => {
-                        through += 1;
+                        progress.through += 1;
                         break;
                     }
-                    Some(d) => t += (d as f64 - self.grid.resolution_m()).max(step_min),
+                    Some(d) => t += (d as f64 - resolution).max(step_min),
                     None => break,
                 }
             }
         }
-        if valid == 0 {
+    }
+
+    /// The score of `progress`: [`score`](Self::score)'s when complete, before that an upper bound
+    /// of it (the beams not yet traced counted as clear of walls).
+    pub fn score_of(&self, progress: &ScoreProgress) -> PoseScore {
+        let c = &self.config;
+        if progress.valid == 0 {
             return PoseScore {
                 hit_fraction: 0.0,
                 through_wall_fraction: 0.0,
-                laser_in_free_space,
+                laser_in_free_space: progress.laser_in_free_space,
                 score: 0.0,
                 strict_hit_fraction: 0.0,
                 strict_score: 0.0,
             };
         }
-        let hit_fraction = hits as f64 / valid as f64;
-        let strict_hit_fraction = strict_hits as f64 / valid as f64;
-        let through_wall_fraction = through as f64 / checked.max(1) as f64;
+        let hit_fraction = progress.hits as f64 / progress.valid as f64;
+        let strict_hit_fraction = progress.strict_hits as f64 / progress.valid as f64;
+        let through_wall_fraction = progress.through as f64 / progress.checked.max(1) as f64;
         let penalised = |fraction: f64| {
-            if laser_in_free_space {
+            if progress.laser_in_free_space {
                 (fraction - c.through_wall_penalty * through_wall_fraction).max(0.0)
             } else {
                 0.0
@@ -274,7 +348,7 @@ impl Verifier {
         PoseScore {
             hit_fraction,
             through_wall_fraction,
-            laser_in_free_space,
+            laser_in_free_space: progress.laser_in_free_space,
             score: penalised(hit_fraction),
             strict_hit_fraction,
             strict_score: penalised(strict_hit_fraction),
@@ -668,6 +742,53 @@ mod tests {
         }
         // The bound is loose exactly where beams cross walls, which random poses do often.
         assert!(penalised > 50, "{penalised}");
+    }
+
+    #[test]
+    fn a_score_traced_phase_by_phase_falls_to_the_full_score_and_never_below() {
+        let grid = room();
+        let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
+        let scan = simulate(&grid, &pose2(6.5, 2.2, 0.3));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut tightened_early = 0;
+        for _ in 0..300 {
+            let pose = pose2(
+                rng.random_range(-1.0..11.0),
+                rng.random_range(-1.0..5.0),
+                rng.random_range(-3.2..3.2),
+            );
+            let full = verifier.score(&scan, &pose);
+            let mut progress = verifier.start_score(&scan, &pose);
+            // Begun, it is the cheap bound.
+            let first = verifier.score_of(&progress);
+            assert_eq!(
+                (first.score, first.strict_score),
+                verifier.score_bounds(&scan, &pose)
+            );
+            let mut last = first;
+            for phase in 0..TRACE_PHASES {
+                assert!(!progress.is_complete());
+                verifier.trace_next(&scan, &pose, &mut progress);
+                let now = verifier.score_of(&progress);
+                assert!(
+                    now.score <= last.score && now.score >= full.score,
+                    "{now:?}"
+                );
+                assert!(
+                    now.strict_score <= last.strict_score && now.strict_score >= full.strict_score
+                );
+                if phase + 1 < TRACE_PHASES && now.score < first.score {
+                    tightened_early += 1;
+                }
+                last = now;
+            }
+            assert!(progress.is_complete());
+            assert_eq!(last, full);
+            // Nothing more to trace.
+            verifier.trace_next(&scan, &pose, &mut progress);
+            assert_eq!(verifier.score_of(&progress), full);
+        }
+        assert!(tightened_early > 50, "{tightened_early}");
     }
 
     #[test]
