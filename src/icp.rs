@@ -308,6 +308,23 @@ pub struct IcpResult {
     pub covariance: Option<Matrix3<f64>>,
 }
 
+/// A refinement's pose before its statistics ([`IcpMap::align_while`]).
+#[derive(Debug, Clone)]
+pub struct Alignment {
+    /// The refined `map_from_laser`.
+    pub map_from_laser: Pose2,
+    /// Whether the updates became negligible (or the cost stalled) before `max_iterations`.
+    pub converged: bool,
+    /// Iterations run.
+    pub iterations: usize,
+    /// `(x, y, theta)` as iterated (`map_from_laser` rounds theta through a rotation).
+    state: Vector3<f64>,
+    /// The correspondence distance of the statistics [m].
+    statistics_distance_m: f64,
+    /// The last iteration's linearization.
+    last: Linearization,
+}
+
 impl IcpMap {
     /// Indexes the occupied points of a map (e.g. `OccupancyGrid::occupied_points`) and its keypoints.
     pub fn new(
@@ -432,8 +449,23 @@ impl IcpMap {
         scan_points: &[Point2<f64>],
         scan_features: &[Feature],
         initial: &Pose2,
-        mut keep_going: impl FnMut(usize, &Pose2) -> bool,
+        keep_going: impl FnMut(usize, &Pose2) -> bool,
     ) -> Option<IcpResult> {
+        let alignment = self.align_while(scan_points, scan_features, initial, keep_going)?;
+        Some(self.statistics(scan_points, scan_features, &alignment))
+    }
+
+    /// [`refine_while`](Self::refine_while) without the final statistics: the pose and how it
+    /// was reached; [`statistics`](Self::statistics) completes it (the same [`IcpResult`]). The
+    /// localizer refines a dozen hypotheses per scan and reports one covariance: the statistics'
+    /// exact linearization was an eighth of its refinement time.
+    pub fn align_while(
+        &self,
+        scan_points: &[Point2<f64>],
+        scan_features: &[Feature],
+        initial: &Pose2,
+        mut keep_going: impl FnMut(usize, &Pose2) -> bool,
+    ) -> Option<Alignment> {
         let c = &self.config;
         if self.points.is_empty() {
             return None;
@@ -499,17 +531,35 @@ impl IcpMap {
                 break;
             }
         }
-        // Final statistics at the refined pose.
+        Some(Alignment {
+            map_from_laser: pose2(x.x, x.y, x.z),
+            converged,
+            iterations,
+            state: x,
+            statistics_distance_m: c.final_max_distance_m.max(max_distance),
+            last: last?,
+        })
+    }
+
+    /// The [`IcpResult`] of an alignment of these scan points and features: the statistics at its
+    /// pose (the last iteration's when too few points correspond there).
+    pub fn statistics(
+        &self,
+        scan_points: &[Point2<f64>],
+        scan_features: &[Feature],
+        alignment: &Alignment,
+    ) -> IcpResult {
+        let c = &self.config;
         let end = self.linearize(
             scan_points,
             scan_features,
-            &x,
-            c.final_max_distance_m.max(max_distance),
+            &alignment.state,
+            alignment.statistics_distance_m,
         );
         let last = if end.correspondences >= c.min_correspondences {
             end
         } else {
-            last?
+            alignment.last.clone()
         };
         let dof = (last.residual_count as f64 - 3.0).max(1.0);
         let variance = last.weighted_squared_residuals / dof;
@@ -518,17 +568,17 @@ impl IcpMap {
             .try_inverse()
             .filter(|_| last.hessian.determinant() > 1e-12)
             .map(|inv| inv * variance);
-        Some(IcpResult {
-            map_from_laser: pose2(x.x, x.y, x.z),
-            converged,
-            iterations,
+        IcpResult {
+            map_from_laser: alignment.map_from_laser,
+            converged: alignment.converged,
+            iterations: alignment.iterations,
             correspondences: last.correspondences,
             inlier_fraction: last.inliers as f64 / scan_points.len().max(1) as f64,
             rmse_m: (last.squared_residuals / last.correspondences.max(1) as f64).sqrt(),
             feature_pairs: last.feature_pairs,
             hessian: last.hessian,
             covariance,
-        })
+        }
     }
 
     /// The map point nearest to `q` (from the lookup grid when there is one), `None` when the
@@ -945,7 +995,7 @@ fn cauchy(r: f64, s: f64) -> f64 {
     1.0 / (1.0 + (r / s) * (r / s))
 }
 
-#[derive(Default)]
+#[derive(Debug, Clone, Default)]
 struct Linearization {
     hessian: Matrix3<f64>,
     gradient: Vector3<f64>,
@@ -1147,6 +1197,29 @@ mod tests {
                 );
                 assert!(a.converged && b.converged);
             }
+        }
+    }
+
+    #[test]
+    fn statistics_after_the_alignment_are_the_refinements_own() {
+        let map_points = walls();
+        let icp = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
+        let truth = pose2(3.0, 1.5, 0.7);
+        let scan = noisy_scan(
+            &map_points,
+            &truth,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(11),
+        );
+        for (start, stop_after) in [
+            (pose2(3.25, 1.3, 0.64), usize::MAX),
+            (pose2(2.8, 1.7, 0.75), usize::MAX),
+            (pose2(3.25, 1.3, 0.64), 3),
+        ] {
+            let keep_going = |iterations: usize, _: &Pose2| iterations < stop_after;
+            let refined = icp.refine_while(&scan, &[], &start, keep_going).unwrap();
+            let alignment = icp.align_while(&scan, &[], &start, keep_going).unwrap();
+            assert_eq!(alignment.map_from_laser, refined.map_from_laser);
+            assert_eq!(icp.statistics(&scan, &[], &alignment), refined);
         }
     }
 

@@ -8,7 +8,7 @@ use crate::cif::{CifConfig, CifExtractor, Descriptor};
 use crate::error::ConfigError;
 use crate::geometry::{heading, pose2, Pose2};
 use crate::heading_prior::{HeadingMask, HeadingPriorConfig, WallDirections};
-use crate::icp::{Feature, IcpConfig, IcpMap};
+use crate::icp::{Alignment, Feature, IcpConfig, IcpMap};
 use crate::keypoints::{KeypointConfig, KeypointDetector};
 use crate::map::OccupancyGrid;
 use crate::resample::{ResampleConfig, Resampler};
@@ -519,7 +519,8 @@ struct Candidate {
     /// The full score under way (`None` until begun).
     progress: Option<ScoreProgress>,
     method: PathName,
-    covariance: Option<Matrix3<f64>>,
+    /// ICP's refinement, whose statistics (the covariance) are computed for the answer only.
+    alignment: Option<Alignment>,
 }
 
 impl MapIndex {
@@ -600,7 +601,7 @@ impl MapIndex {
             ..LocalizeStats::default()
         };
         if stats.valid_beams < self.layering.min_valid_beams {
-            return self.answer(scan, &[], &[], stats, started);
+            return self.answer(scan, &[], &[], &[], stats, started);
         }
         let t = Instant::now();
         let ScanInputs {
@@ -640,7 +641,7 @@ impl MapIndex {
             };
             if method == Method::Cif || confident() {
                 stats.verified = candidates.len();
-                return self.answer(scan, &scan_features, &candidates, stats, started);
+                return self.answer(scan, &points, &scan_features, &candidates, stats, started);
             }
         } else {
             stats.features_ms = elapsed_ms(t);
@@ -679,7 +680,7 @@ impl MapIndex {
         self.settle(scan, &mut candidates);
         stats.refine_ms += elapsed_ms(t);
         stats.verified = candidates.len();
-        self.answer(scan, &scan_features, &candidates, stats, started)
+        self.answer(scan, &points, &scan_features, &candidates, stats, started)
     }
 
     /// The poses of `hypotheses` (support order) the fast path refines: the first
@@ -741,7 +742,7 @@ impl MapIndex {
             };
             let Some(refined) = self
                 .icp
-                .refine_while(points, scan_features, &pose, keep_going)
+                .align_while(points, scan_features, &pose, keep_going)
             else {
                 continue;
             };
@@ -754,7 +755,7 @@ impl MapIndex {
                 settled: false,
                 progress: Some(progress),
                 method,
-                covariance: refined.covariance,
+                alignment: Some(refined),
             });
         }
     }
@@ -990,6 +991,7 @@ impl MapIndex {
     fn answer(
         &self,
         scan: &Scan,
+        points: &[Point2<f64>],
         scan_features: &[Feature],
         candidates: &[Candidate],
         mut stats: LocalizeStats,
@@ -1019,7 +1021,10 @@ impl MapIndex {
             method: candidates[i].method,
         });
         let with_pose = decision.status != Status::NotFound;
-        // Everything up to here, the pose polish included.
+        let covariance = best
+            .and_then(|c| c.alignment.as_ref())
+            .and_then(|a| self.icp.statistics(points, scan_features, a).covariance);
+        // Everything up to here, the pose polish and the covariance included.
         stats.total_ms = elapsed_ms(started);
         Localization {
             status: decision.status,
@@ -1034,7 +1039,7 @@ impl MapIndex {
             paths_agree: decision
                 .best
                 .is_some_and(|i| self.paths_agree(candidates, i)),
-            covariance: best.and_then(|c| c.covariance),
+            covariance,
             stats,
         }
     }
@@ -1147,7 +1152,7 @@ mod tests {
             settled: true,
             progress: None,
             method,
-            covariance: None,
+            alignment: None,
         }
     }
 
@@ -1202,7 +1207,7 @@ mod tests {
                     settled: true,
                     progress: None,
                     method: method(k),
-                    covariance: None,
+                    alignment: None,
                 })
                 .collect();
             let mut lazy: Vec<Candidate> = exact
@@ -1255,7 +1260,7 @@ mod tests {
             settled: true,
             progress: None,
             method: PathName::Cif,
-            covariance: None,
+            alignment: None,
         };
         let polished = index.polish(&scan, &start, 0.05).expect("a clear gain");
         let (before, _) = crate::geometry::pose_error(&off, &truth);
@@ -1328,6 +1333,7 @@ mod tests {
         let answer = index.answer(
             &no_beams,
             &[],
+            &[],
             &agreed_best,
             LocalizeStats::default(),
             Instant::now(),
@@ -1337,6 +1343,7 @@ mod tests {
             !index
                 .answer(
                     &no_beams,
+                    &[],
                     &[],
                     &clear,
                     LocalizeStats::default(),
