@@ -116,14 +116,16 @@ pub struct IcpConfig {
     pub approximate_until_m: f64,
     /// The approximate phase aligns every `approximate_stride`-th scan point (their dense terms
     /// weighted by the stride, so the keypoint pairs keep their share); the exact phase aligns
-    /// them all. 1 uses every point. Default 2.
+    /// them all. 1 uses every point. Default 1.
     ///
-    /// Measured 2026-12-18 (evening) against 1: refinement 0.85x on the cases' queries (`cif`,
-    /// one thread). Answers moved both ways at the margin: every 2nd localizable query of the five
-    /// logs (1225) `auto` 1023 right / 19 wrong -> 1031 / 20, `cif` 931 / 42 -> 934 / 44; the
-    /// whole cases (396) `auto` 368 / 2 -> 364 / 3, `cif` 344 / 9 -> 343 / 9. The new wrong ones sit
-    /// at margins of 0.08-0.15 or, for Intel case query 66, on the 3-degree line (2.8 -> 3.2
-    /// degrees off, the same place).
+    /// Measured 2026-12-18 (evening), 2 against 1: refinement 0.85x on the cases' queries (`cif`,
+    /// one thread). Answers moved both ways at the margin on the large samples: every 2nd
+    /// localizable query of the five logs (1225) `auto` 1023 right / 19 wrong -> 1031 / 20, `cif`
+    /// 931 / 42 -> 934 / 44; the whole cases (396) `auto` 368 / 2 -> 364 / 3, `cif` 344 / 9 -> 343 /
+    /// 9 (Intel case query 66 crossed the 3-degree line, 2.8 -> 3.2 degrees off, the same place).
+    /// But on the report's 422 queries `auto` fell from 86.7 % right / 0.7 % wrong to 84.6 / 1.4
+    /// (10 right answers lost, 8 of them to abstentions whose margins shrank by 0.01-0.12, 1
+    /// gained) and `cif` from 79.9 / 2.6 to 78.4 / 3.6: under the 85 % target, so not the default.
     ///
     /// Also tried then: skipping the exact phase of a refinement whose bound at the approximate
     /// phase's end was 0.15 under the best bound so far (refinement 0.92x). It turned 3
@@ -167,7 +169,7 @@ impl Default for IcpConfig {
             max_lookup_cells: 100_000_000,
             scan_voxel_m: 0.0,
             approximate_until_m: 1e-3,
-            approximate_stride: 2,
+            approximate_stride: 1,
             stall_cost_change: 0.01,
         }
     }

@@ -65,7 +65,7 @@ pub struct LayeringConfig {
     ///   logs, 1225, and the whole cases, 396): the fast path 0.6-0.7x, `auto` 1041 right / 25
     ///   wrong on the logs against 1023 / 16 (1036 / 23 with the ICP phases and the abandonment),
     ///   the corridor's 180-degree and repeated-room twins never refined.
-    /// - 8 + 2 instead of 10 + 2 (2026-12-18, evening, with `IcpConfig::approximate_stride`): on
+    /// - 8 + 2 instead of 10 + 2 (2026-12-18, evening, with `IcpConfig::approximate_stride` at 2): on
     ///   the 1225 log queries `auto` 1034 / 21 against 1031 / 20 and `cif` 937 / 50 against
     ///   934 / 44; the whole cases unchanged (364 / 3, 343 / 9).
     ///   Offline, on the cases' queries, a band wide enough to keep every hypothesis that ends

@@ -136,7 +136,7 @@ pub struct TriangleConfig {
     /// all (`use_triangles = false`) the counts were as close (`auto` 1020 / 19 on the logs and
     /// 369 / 3 on the cases, before `stall_cost_change`), and the hypotheses took 0.6-0.7x: the
     /// paper's triangles stay, on the keypoints nearest the laser, where they are best measured.
-    /// 8 instead of 10 (2026-12-18, evening, with `IcpConfig::approximate_stride`): the logs'
+    /// 8 instead of 10 (2026-12-18, evening, with `IcpConfig::approximate_stride` at 2): the logs'
     /// 1225 `auto` 1031 / 21 against 1031 / 20, `cif` 933 / 45 against 934 / 44, the whole cases
     /// `auto` 363 / 3 against 364 / 3; the hypotheses 0.85x on Intel and no measurable change on
     /// ACES over three alternating runs. Not adopted.

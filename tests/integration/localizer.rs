@@ -132,13 +132,11 @@ fn intel_case_queries_stay_right() {
 
 /// The diagnosis names the stage that lost a real query's right answer. ACES case, measured
 /// 2026-12-18 (`auto`): query 97's truth refined by ICP scores 0.74 while its 180-degree twin 33 m
-/// away scores 0.82 (verification); query 82's truth leads a 180-degree twin 25 m away by 0.017
-/// (0.817 and 0.800 since ICP's approximate phase aligns every 2nd point; the twin led by 0.005
-/// before, refined away), too little to answer (decision); query 79's truth is refined to 0.78,
-/// but the fallback's two 180-degree twins 8-10 m away reach 0.80 (refined away); query 0 is
-/// answered right (no diagnosis). These sit at the decision's margin and move with any change
-/// to ICP: query 83 (right at 0.83, a runner-up 29 m away within 0.07, the decision) is now
-/// answered right, at a margin of 0.083. Query 204's truth would win (0.67 against
+/// away scores 0.82 (verification); query 82's truth and a 180-degree twin 25 m away tie (0.817
+/// and 0.822 since ICP stops once its cost stalls, 0.833 and 0.822 before): the truth's hypothesis
+/// was refined but ends just below the twin (refined away; it was the decision when the truth led
+/// by 0.01), and either way the answer is `ambiguous`; query 83's best is right (0.83) but a
+/// runner-up 29 m away comes within 0.07 (decision); query 0 is answered right (no diagnosis). Query 204's truth would win (0.67 against
 /// 0.45) but its hypothesis ranks 16th by support: refining the first 12 by support alone loses it
 /// (ranked out), while the default promotes it by its unrefined fit and answers it right.
 #[test]
@@ -162,11 +160,11 @@ fn the_diagnosis_names_the_stage_that_lost_the_answer() {
     assert_eq!(d97.lost_at, LostAt::Verification, "{d97:?}");
     assert_eq!(
         diagnose(&index, 82).map(|d| d.lost_at),
-        Some(LostAt::Decision)
+        Some(LostAt::RefinedAway)
     );
     assert_eq!(
-        diagnose(&index, 79).map(|d| d.lost_at),
-        Some(LostAt::RefinedAway)
+        diagnose(&index, 83).map(|d| d.lost_at),
+        Some(LostAt::Decision)
     );
     assert_eq!(diagnose(&index, 0), None);
     assert_eq!(diagnose(&index, 204), None);
