@@ -348,6 +348,8 @@ struct PairIndex {
     distance_cell_m: f64,
     /// Direction bins over the circle, each at least `direction_tolerance_rad` wide.
     bins: DirectionBins,
+    /// The direction tolerance [rad] of the look-ups (the distance tolerance is the cell).
+    direction_tolerance_rad: f64,
 }
 
 /// Bins of a map pair's own direction (`base_rad`) modulo 180 degrees, the innermost key of the
@@ -416,6 +418,7 @@ impl PairIndex {
             cells,
             distance_cell_m,
             bins,
+            direction_tolerance_rad,
         };
         let key = |p: &MapPair| {
             let cell = (cell_of(p) - first_cell) as usize;
@@ -445,21 +448,23 @@ impl PairIndex {
         ((cell * self.bins.count + bin_a) * self.bins.count + bin_b) * BASE_BINS
     }
 
-    /// Every pair whose bucket can hold a pair within the tolerances of `(distance, rel_a, rel_b)`
-    /// and whose base bin is in `bases` (`bases[k]`: bin `k` may hold an allowed heading); the
-    /// caller applies the exact tests.
+    /// Every pair whose bucket can hold a pair within the index's tolerances (the distance cell
+    /// and the direction tolerance it was built with) of `(distance, rel_a, rel_b)` and whose
+    /// base bin is in `bases` (`bases[k]`: bin `k` may hold an allowed heading); the caller
+    /// applies the exact tests. `ranges` is scratch space, reused across calls.
     fn near(
         &self,
         distance_m: f64,
         relative_rad: [f64; 2],
-        distance_tolerance_m: f64,
-        direction_tolerance_rad: f64,
         bases: &[bool; BASE_BINS],
+        ranges: &mut Vec<(usize, usize)>,
         mut visit: impl FnMut(&MapPair),
     ) {
         if self.pairs.is_empty() {
             return;
         }
+        let (distance_tolerance_m, direction_tolerance_rad) =
+            (self.distance_cell_m, self.direction_tolerance_rad);
         let lo =
             quantise(distance_m - distance_tolerance_m, self.distance_cell_m) - self.first_cell;
         let hi =
@@ -486,7 +491,7 @@ impl PairIndex {
         // are independent of one another, so their cache misses overlap instead of waiting one
         // by one behind each bucket's visits (the same hypotheses; on the ACES case's queries
         // 0.93x their time over three alternating runs, 2026-12-18).
-        let mut ranges: Vec<(usize, usize)> = Vec::with_capacity(64);
+        ranges.clear();
         for cell in lo..=hi {
             for a in self.bins.near(relative_rad[0], direction_tolerance_rad) {
                 for b in self.bins.near(relative_rad[1], direction_tolerance_rad) {
@@ -507,7 +512,7 @@ impl PairIndex {
             .iter()
             .fold(0.0f32, |sum, &(from, _)| sum + self.pairs[from].distance_m);
         std::hint::black_box(touched);
-        for &(from, to) in &ranges {
+        for &(from, to) in ranges.iter() {
             self.pairs[from..to].iter().for_each(&mut visit);
         }
     }
@@ -812,7 +817,12 @@ impl MapFeatures {
             .collect();
         let mut triangles: Vec<MapTriangle> = triangles.into_iter().map(|(t, _)| t).collect();
         triangles.shrink_to_fit();
+        let histograms32: Vec<[f32; DESCRIPTOR_LEN]> = keypoints
+            .iter()
+            .map(|k| k.histograms.map(|v| v as f32))
+            .collect();
         let memory_bytes = keypoints.capacity() * std::mem::size_of::<MapKeypoint>()
+            + histograms32.capacity() * std::mem::size_of::<[f32; DESCRIPTOR_LEN]>()
             + triangles.capacity() * std::mem::size_of::<MapTriangle>()
             + pairs.pairs.capacity() * std::mem::size_of::<MapPair>()
             + pairs.starts.capacity() * std::mem::size_of::<u32>()
@@ -826,10 +836,6 @@ impl MapFeatures {
             memory_bytes,
             ..Default::default()
         };
-        let histograms32 = keypoints
-            .iter()
-            .map(|k| k.histograms.map(|v| v as f32))
-            .collect();
         Self {
             config: *config,
             keypoints,
@@ -971,6 +977,8 @@ impl MapFeatures {
         }
 
         if c.use_pairs {
+            // The bucket ranges of one look-up, reused across the scan's pairs.
+            let mut ranges = Vec::new();
             for x in 0..used.len() {
                 for y in x + 1..used.len() {
                     let (a, b) = (used[x], used[y]);
@@ -984,7 +992,7 @@ impl MapFeatures {
                         let (_, rs, rt, scan_base) =
                             pair_invariants(&point(s), dir(s), &point(t), dir(t));
                         let bases = allowed_bases(headings, scan_base);
-                        self.pairs.near(d, [rs, rt], tol, dtol, &bases, |pair| {
+                        self.pairs.near(d, [rs, rt], &bases, &mut ranges, |pair| {
                             stats.lookups += 1;
                             if (pair.distance_m as f64 - d).abs() > tol
                                 || angle_distance(rs, pair.relative_rad[0] as f64) > dtol
@@ -1894,7 +1902,7 @@ mod tests {
                 .map(|p| p.ends)
                 .collect();
             let mut found = Vec::new();
-            index.near(d, r, tol, dtol, &bases, |p| {
+            index.near(d, r, &bases, &mut Vec::new(), |p| {
                 inspected += 1;
                 if within(p, d, r) {
                     found.push(p.ends);
