@@ -1202,16 +1202,22 @@ mod tests {
         }
     }
 
-    #[test]
-    fn statistics_after_the_alignment_are_the_refinements_own() {
+    /// ICP over [`walls`] with the default settings, and its [`noisy_scan`] from (3, 1.5, 0.7)
+    /// drawn with `seed`.
+    fn walls_and_scan(seed: u64) -> (IcpMap, Vec<Point2<f64>>) {
         let map_points = walls();
-        let icp = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
-        let truth = pose2(3.0, 1.5, 0.7);
         let scan = noisy_scan(
             &map_points,
-            &truth,
-            &mut rand_chacha::ChaCha8Rng::seed_from_u64(11),
+            &pose2(3.0, 1.5, 0.7),
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
         );
+        let icp = IcpMap::new(map_points, vec![], IcpConfig::default()).unwrap();
+        (icp, scan)
+    }
+
+    #[test]
+    fn statistics_after_the_alignment_are_the_refinements_own() {
+        let (icp, scan) = walls_and_scan(11);
         for (start, stop_after) in [
             (pose2(3.25, 1.3, 0.64), usize::MAX),
             (pose2(2.8, 1.7, 0.75), usize::MAX),
@@ -1241,14 +1247,8 @@ mod tests {
 
     #[test]
     fn a_refinement_stops_where_the_caller_says() {
-        let map_points = walls();
-        let icp = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
+        let (icp, scan) = walls_and_scan(7);
         let truth = pose2(3.0, 1.5, 0.7);
-        let scan = noisy_scan(
-            &map_points,
-            &truth,
-            &mut rand_chacha::ChaCha8Rng::seed_from_u64(7),
-        );
         let start = pose2(3.25, 1.3, 0.64);
         let mut asked = Vec::new();
         let stopped = icp
