@@ -65,13 +65,13 @@ pub struct LayeringConfig {
     ///   logs, 1225, and the whole cases, 396): the fast path 0.6-0.7x, `auto` 1041 right / 25
     ///   wrong on the logs against 1023 / 16 (1036 / 23 with the ICP phases and the abandonment),
     ///   the corridor's 180-degree and repeated-room twins never refined.
-    /// - 8 + 2 instead of 10 + 2 (2026-12-18, evening, with `IcpConfig::approximate_stride` at 2): on
-    ///   the 1225 log queries `auto` 1034 / 21 against 1031 / 20 and `cif` 937 / 50 against
-    ///   934 / 44; the whole cases unchanged (364 / 3, 343 / 9).
     ///   Offline, on the cases' queries, a band wide enough to keep every hypothesis that ends
     ///   within 0.3 of the best would finish 47 % of them (0.4 after 6 iterations) to 58 % (0.5
     ///   after 8). Of the 12 refined poses only 5-8 % end within 1-10 cm of an earlier one, so
     ///   stopping runs that meet one saves little too.
+    /// - 8 + 2 instead of 10 + 2 (2026-12-18, evening, with `IcpConfig::approximate_stride` at 2): on
+    ///   the 1225 log queries `auto` 1034 / 21 against 1031 / 20 and `cif` 937 / 50 against
+    ///   934 / 44; the whole cases unchanged (364 / 3, 343 / 9).
     pub max_cif_hypotheses: usize,
     /// Hypotheses below the first `max_cif_hypotheses` (by support) that are refined and verified
     /// too: those whose unrefined pose puts the most scan endpoints within `prerank_hit_distance_m`
