@@ -256,10 +256,22 @@ impl Verifier {
     /// gives an upper bound of it in between (exact once complete): a candidate that cannot win
     /// is set aside after a part of the tracing.
     pub fn start_score(&self, scan: &Scan, map_from_laser: &Pose2) -> ScoreProgress {
+        let laser = Point2::from(map_from_laser.translation.vector);
+        self.count_endpoints(scan, map_from_laser, self.laser_may_stand(&laser))
+    }
+
+    /// The endpoint counts of a score (hits, strict hits, beams long enough to trace), nothing
+    /// traced.
+    fn count_endpoints(
+        &self,
+        scan: &Scan,
+        map_from_laser: &Pose2,
+        laser_in_free_space: bool,
+    ) -> ScoreProgress {
         let c = &self.config;
         let laser = Point2::from(map_from_laser.translation.vector);
         let mut progress = ScoreProgress {
-            laser_in_free_space: self.laser_may_stand(&laser),
+            laser_in_free_space,
             ..ScoreProgress::default()
         };
         for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
@@ -364,26 +376,9 @@ impl Verifier {
         if !self.laser_may_stand(&laser) {
             return (0.0, 0.0);
         }
-        let (mut valid, mut hits, mut strict_hits) = (0usize, 0usize, 0usize);
-        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
-            let Some(r) = scan.valid_range(i) else {
-                continue;
-            };
-            valid += 1;
-            match self.hit(&(laser + direction * r)) {
-                Hit::Strict => (hits, strict_hits) = (hits + 1, strict_hits + 1),
-                Hit::NearUnknown => hits += 1,
-                Hit::Miss => {}
-            }
-        }
-        if valid == 0 {
-            (0.0, 0.0)
-        } else {
-            (
-                hits as f64 / valid as f64,
-                strict_hits as f64 / valid as f64,
-            )
-        }
+        // With nothing traced the penalty is 0: the scores are the hit fractions.
+        let bounds = self.score_of(&self.count_endpoints(scan, map_from_laser, true));
+        (bounds.score, bounds.strict_score)
     }
 
     /// The share of `endpoints` (laser frame) that `map_from_laser` places within `distance_m` of an
