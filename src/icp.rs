@@ -497,12 +497,12 @@ impl IcpMap {
             if step.correspondences < c.min_correspondences {
                 return None;
             }
-            let dx = match step.hessian.cholesky() {
+            let hessian = step.hessian();
+            let dx = match hessian.cholesky() {
                 Some(ch) => ch.solve(&(-step.gradient)),
                 None => {
                     // Rank-deficient (a corridor): damp like Levenberg-Marquardt.
-                    let damped =
-                        step.hessian + Matrix3::identity() * 1e-6 * (1.0 + step.hessian.trace());
+                    let damped = hessian + Matrix3::identity() * 1e-6 * (1.0 + hessian.trace());
                     damped.cholesky()?.solve(&(-step.gradient))
                 }
             };
@@ -565,10 +565,10 @@ impl IcpMap {
         };
         let dof = (last.residual_count as f64 - 3.0).max(1.0);
         let variance = last.weighted_squared_residuals / dof;
-        let covariance = last
-            .hessian
+        let hessian = last.hessian();
+        let covariance = hessian
             .try_inverse()
-            .filter(|_| last.hessian.determinant() > 1e-12)
+            .filter(|_| hessian.determinant() > 1e-12)
             .map(|inv| inv * variance);
         IcpResult {
             map_from_laser: alignment.map_from_laser,
@@ -578,7 +578,7 @@ impl IcpMap {
             inlier_fraction: last.inliers as f64 / scan_points.len().max(1) as f64,
             rmse_m: (last.squared_residuals / last.correspondences.max(1) as f64).sqrt(),
             feature_pairs: last.feature_pairs,
-            hessian: last.hessian,
+            hessian,
             covariance,
         }
     }
@@ -711,9 +711,8 @@ struct NearestLookup {
     /// into `lists` when they do not, `u32::MAX` when none is within the padding (no correspondence
     /// can come from there) and on the outer ring, which no query reads. One read per query instead
     /// of nine over three rows: on the cases' queries the same answers, refinement 0.71-0.90x.
-    /// (Three more exact rewrites of the linearization showed no gain and were left out: accumulating
-    /// only the Hessian's upper triangle, refinement 0.99-1.04x; storing each point beside its
-    /// normal, 1.13x over five alternating runs in which the unchanged hypotheses also took 1.12x;
+    /// (Two more exact rewrites of the linearization showed no gain and were left out: storing each
+    /// point beside its normal, 1.13x over five alternating runs in which the unchanged hypotheses also took 1.12x;
     /// a copy of each list's points beside its indices, 1.06-1.15x over three, 2026-12-18. Two
     /// thirds of the lookups on the cases' queries read a list: of 2 points for 29 %, 3 for 16 %,
     /// 4 or more for 22 %. Storing both grids in 4 x 4-cell tiles, one cache line each, gave the
@@ -853,8 +852,9 @@ impl NearestLookup {
 
     /// The point nearest to the centre of `q`'s cell.
     fn own(&self, q: &Point2<f64>) -> Option<usize> {
-        let col = (q.x - self.min_corner.x) / self.cell_m;
-        let row = (q.y - self.min_corner.y) / self.cell_m;
+        let inv = 1.0 / self.cell_m;
+        let col = (q.x - self.min_corner.x) * inv;
+        let row = (q.y - self.min_corner.y) * inv;
         if !(col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64) {
             return None;
         }
@@ -865,8 +865,9 @@ impl NearestLookup {
     /// The nearest of the points stored in the 3 x 3 cells around `q`'s cell, by true distance:
     /// nearly always the exact nearest (the test measures how nearly).
     fn get(&self, q: &Point2<f64>, points: &[Point2<f64>]) -> Option<usize> {
-        let col = (q.x - self.min_corner.x) / self.cell_m;
-        let row = (q.y - self.min_corner.y) / self.cell_m;
+        let inv = 1.0 / self.cell_m;
+        let col = (q.x - self.min_corner.x) * inv;
+        let row = (q.y - self.min_corner.y) * inv;
         // The padding leaves a ring of cells with no point in it, so the neighbours exist. The bounds
         // hold for the unrounded quotients exactly when they hold for their floors, and truncation
         // is then the floor (without its libm call).
@@ -992,14 +993,25 @@ impl FeatureGrid {
     }
 }
 
-/// Cauchy kernel weight for residual `r` at scale `s`.
+/// Cauchy kernel weight for residual `r` at scale `s`: `1 / (1 + (r / s)^2)` with one division
+/// instead of two (every dense correspondence of every iteration computes one).
 fn cauchy(r: f64, s: f64) -> f64 {
-    1.0 / (1.0 + (r / s) * (r / s))
+    let s2 = s * s;
+    s2 / (s2 + r * r)
 }
 
+/// The sums of one Gauss-Newton iteration.
+///
+/// The per-point loop is bound by latencies, not memory (2026-12-18, evening: the same 104 ACES
+/// scans linearized 100 times at their reference poses took 19 ns per point in the approximate
+/// phase, warm): a product by the inverse cell instead of two divisions in the lookups (17 ns),
+/// the kernel with one division (16 ns), the Hessian's upper triangle summed in place instead of a
+/// 3 x 3 outer product per term (14.5 ns; alone, before, it had shown no gain). The exact phase
+/// went from 26 to 22 ns per point; refinement on the cases' queries 0.78-0.8x, the same answers.
 #[derive(Debug, Clone, Default)]
 struct Linearization {
-    hessian: Matrix3<f64>,
+    /// The Hessian's upper triangle, row by row: (0,0), (0,1), (0,2), (1,1), (1,2), (2,2).
+    upper: [f64; 6],
     gradient: Vector3<f64>,
     correspondences: usize,
     inliers: usize,
@@ -1009,10 +1021,23 @@ struct Linearization {
     weighted_squared_residuals: f64,
 }
 
+/// The index pairs of [`Linearization::upper`].
+const UPPER: [(usize, usize); 6] = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
+
 impl Linearization {
+    /// The Hessian: the upper triangle mirrored (`J_a J_b w` is `J_b J_a w` to the bit).
+    fn hessian(&self) -> Matrix3<f64> {
+        let h = &self.upper;
+        Matrix3::new(h[0], h[1], h[2], h[1], h[3], h[4], h[2], h[4], h[5])
+    }
+
     /// One weighted residual with its Jacobian in (x, y, theta).
+    #[inline(always)]
     fn add(&mut self, residual: f64, jacobian: Vector3<f64>, weight: f64) {
-        self.hessian += jacobian * jacobian.transpose() * weight;
+        let j = jacobian;
+        for (sum, (a, b)) in self.upper.iter_mut().zip(UPPER) {
+            *sum += j[a] * j[b] * weight;
+        }
         self.gradient += jacobian * (residual * weight);
         self.weighted_squared_residuals += weight * residual * residual;
         self.residual_count += 1;
@@ -1021,7 +1046,9 @@ impl Linearization {
     /// The dense terms of a subsample of every `stride`-th point, counted as the whole set's.
     fn scale_dense(&mut self, stride: usize) {
         let s = stride as f64;
-        self.hessian *= s;
+        for sum in &mut self.upper {
+            *sum *= s;
+        }
         self.gradient *= s;
         self.weighted_squared_residuals *= s;
         self.squared_residuals *= s;
@@ -1033,6 +1060,7 @@ impl Linearization {
     /// One dense correspondence: `error` from the map point to the transformed scan point, `rp`
     /// the rotated scan point (without the translation); point-to-plane along the map point's
     /// normal, point-to-point where it has none.
+    #[inline(always)]
     fn add_point(
         &mut self,
         error: &Vector2<f64>,

@@ -254,6 +254,8 @@ pub struct DistanceField {
     width: usize,
     height: usize,
     resolution_m: f64,
+    /// `1 / resolution_m`, for [`axis_cell`].
+    inverse_resolution: f64,
     map_from_grid: Pose2,
     distances_m: Vec<f32>,
 }
@@ -299,6 +301,7 @@ impl DistanceField {
             width: w,
             height: h,
             resolution_m: grid.resolution_m,
+            inverse_resolution: 1.0 / grid.resolution_m,
             map_from_grid: grid.map_from_grid,
             distances_m,
         }
@@ -313,23 +316,34 @@ impl DistanceField {
     /// Distance [m] at the cell holding a map-frame point, or `None` outside the grid.
     pub fn at_point(&self, p_map: &Point2<f64>) -> Option<f32> {
         let p = self.map_from_grid.inverse_transform_point(p_map);
-        // As in `OccupancyGrid::world_to_cell`: truncation of an in-range quotient is its floor.
-        let col = p.x / self.resolution_m;
-        let row = p.y / self.resolution_m;
-        if col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64 {
-            self.at_cell(Cell {
-                col: col as usize,
-                row: row as usize,
-            })
-        } else {
-            None
-        }
+        let col = axis_cell(p.x, self.resolution_m, self.inverse_resolution, self.width)?;
+        let row = axis_cell(p.y, self.resolution_m, self.inverse_resolution, self.height)?;
+        Some(self.distances_m[row * self.width + col])
     }
 
     /// All distances, row-major, row 0 at the bottom [m].
     pub fn distances_m(&self) -> &[f32] {
         &self.distances_m
     }
+}
+
+/// The cell along one axis of a grid-frame coordinate `x` [m]: `Some((x / resolution) as usize)`
+/// when `0 <= x / resolution < count` (truncation of an in-range quotient is its floor, as in
+/// `OccupancyGrid::world_to_cell`), `None` otherwise, bit for bit, but from the product by
+/// `inverse` (1 / resolution) wherever that cannot differ: sphere tracing chains these reads, and
+/// the division's latency was a fifth of each step. The product is within a few ulps of the
+/// quotient, so when it lies more than 1e-6 from a whole number (and below 2^30) the two have the
+/// same floor and the same side of 0 and `count`; the quotient decides the rest.
+#[inline]
+fn axis_cell(x: f64, resolution: f64, inverse: f64, count: usize) -> Option<usize> {
+    let product = x * inverse;
+    let whole = product as usize;
+    let fraction = product - whole as f64;
+    if whole < count.min(1 << 30) && (1e-6..=1.0 - 1e-6).contains(&fraction) {
+        return Some(whole);
+    }
+    let quotient = x / resolution;
+    (quotient >= 0.0 && quotient < count as f64).then_some(quotient as usize)
 }
 
 /// Working memory of [`distance_transform_1d`], reused across lines.
@@ -402,6 +416,49 @@ mod tests {
     use super::*;
     use crate::geometry::pose2;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn axis_cells_are_the_quotients_cells_bit_for_bit() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for resolution in [0.05, 0.1, 0.025, 0.3, 1.0 / 3.0] {
+            let inverse = 1.0 / resolution;
+            let count = 2000;
+            let quotient_cell = |x: f64| {
+                let q = x / resolution;
+                (q >= 0.0 && q < count as f64).then_some(q as usize)
+            };
+            for _ in 0..100_000 {
+                // Around cell borders (where product and quotient can round apart), anywhere, and
+                // outside the grid on both sides.
+                let border = rng.random_range(-2..=count as i64 + 2) as f64 * resolution;
+                let x = match rng.random_range(0..3) {
+                    0 => border + rng.random_range(-1e-12..1e-12),
+                    1 => border * (1.0 + rng.random_range(-4e-16..4e-16)),
+                    _ => rng.random_range(-1.0..count as f64 * resolution + 1.0),
+                };
+                assert_eq!(
+                    axis_cell(x, resolution, inverse, count),
+                    quotient_cell(x),
+                    "{x}"
+                );
+            }
+            for x in [
+                0.0,
+                -0.0,
+                f64::NAN,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                1e300,
+                -1e-300,
+            ] {
+                assert_eq!(
+                    axis_cell(x, resolution, inverse, count),
+                    quotient_cell(x),
+                    "{x}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn cell_world_maths_with_yawed_origin() {

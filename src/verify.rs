@@ -306,28 +306,45 @@ impl Verifier {
         let laser = Point2::from(map_from_laser.translation.vector);
         let resolution = self.grid.resolution_m();
         let step_min = 0.5 * resolution;
-        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
-            if i % TRACE_PHASES != phase {
-                continue;
-            }
-            let Some(r) = scan.valid_range(i) else {
-                continue;
-            };
-            if r > c.max_check_range_m || r <= c.through_wall_margin_m {
-                continue;
-            }
-            // Sphere tracing on the distance field: a step of (distance - one cell) cannot jump over an
-            // occupied cell, so the march is exact to a cell and takes few steps in open space.
-            let stop = r - c.through_wall_margin_m;
-            let mut t = 0.0;
-            while t < stop {
-                match self.distances.at_point(&(laser + direction * t)) {
+        // The beams of this phase that get traced: (direction, distance so far, where to stop).
+        let mut marching: Vec<(Vector2<f64>, f64, f64)> =
+            beam_directions(scan, heading(map_from_laser))
+                .filter(|&(i, _)| i % TRACE_PHASES == phase)
+                .filter_map(|(i, direction)| {
+                    let r = scan.valid_range(i)?;
+                    (r <= c.max_check_range_m && r > c.through_wall_margin_m).then_some((
+                        direction,
+                        0.0,
+                        r - c.through_wall_margin_m,
+                    ))
+                })
+                .collect();
+        // Sphere tracing on the distance field: a step of (distance - one cell) cannot jump over an
+        // occupied cell, so the march is exact to a cell and takes few steps in open space. Each
+        // step waits on the distance read before it, so the beams march in turn, one step each per
+        // round: the reads of different beams overlap instead of queueing behind one another. Every
+        // beam takes the steps it took marched alone (`stop` > 0, so each takes at least one), so
+        // the counts are the same (2026-12-18, evening: the decision's tracing 0.55-0.6x the time
+        // on the report's queries of Intel, ACES and freiburg-079).
+        while !marching.is_empty() {
+            let mut k = 0;
+            while k < marching.len() {
+                let (direction, t, stop) = &mut marching[k];
+                let done = match self.distances.at_point(&(laser + *direction * *t)) {
                     Some(0.0) => {
                         progress.through += 1;
-                        break;
+                        true
                     }
-                    Some(d) => t += (d as f64 - resolution).max(step_min),
-                    None => break,
+                    Some(d) => {
+                        *t += (d as f64 - resolution).max(step_min);
+                        *t >= *stop
+                    }
+                    None => true,
+                };
+                if done {
+                    marching.swap_remove(k);
+                } else {
+                    k += 1;
                 }
             }
         }
