@@ -1304,6 +1304,68 @@ struct Proposal {
     correspondences: [(usize, usize); 3],
 }
 
+/// The clustering cells within one cell of a cluster's (the 3 x 3 cells a proposal searches),
+/// as bits over the founders' cells grown by one: a proposal in a cell not marked can join no
+/// cluster. Over 2^26 cells (proposals spread over kilometres) every cell counts as marked.
+struct NearCells {
+    min: (i64, i64),
+    width: i64,
+    height: i64,
+    bits: Option<Vec<u64>>,
+}
+
+impl NearCells {
+    fn around(cells: &[(i64, i64)]) -> Self {
+        let lo = cells
+            .iter()
+            .fold((i64::MAX, i64::MAX), |m, c| (m.0.min(c.0), m.1.min(c.1)));
+        let hi = cells
+            .iter()
+            .fold((i64::MIN, i64::MIN), |m, c| (m.0.max(c.0), m.1.max(c.1)));
+        let min = (lo.0.saturating_sub(1), lo.1.saturating_sub(1));
+        let width = hi.0.saturating_add(2).saturating_sub(min.0).max(0);
+        let height = hi.1.saturating_add(2).saturating_sub(min.1).max(0);
+        let bits = width
+            .checked_mul(height)
+            .filter(|&n| n <= 1 << 26)
+            .map(|n| vec![0u64; (n as usize).div_ceil(64)]);
+        Self {
+            min,
+            width,
+            height,
+            bits,
+        }
+    }
+
+    fn bit(&self, (x, y): (i64, i64)) -> Option<usize> {
+        let (x, y) = (x.checked_sub(self.min.0)?, y.checked_sub(self.min.1)?);
+        ((0..self.width).contains(&x) && (0..self.height).contains(&y))
+            .then(|| (y * self.width + x) as usize)
+    }
+
+    /// Marks the 3 x 3 cells around a cluster's cell (one of the cells it was built around).
+    fn mark(&mut self, (x, y): (i64, i64)) {
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                let Some(b) = self.bit((x + dx, y + dy)) else {
+                    continue;
+                };
+                if let Some(bits) = &mut self.bits {
+                    bits[b / 64] |= 1 << (b % 64);
+                }
+            }
+        }
+    }
+
+    fn contains(&self, cell: (i64, i64)) -> bool {
+        let Some(bits) = &self.bits else {
+            return true;
+        };
+        self.bit(cell)
+            .is_some_and(|b| bits[b / 64] & (1 << (b % 64)) != 0)
+    }
+}
+
 /// Greedy clustering: best proposals first, each joins the first earlier cluster within the tolerances
 /// (or founds one, if it scores at least `min_founding_score`). Returns the best `max` clusters,
 /// ranked, and how many there were.
@@ -1346,12 +1408,8 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
                 .cmp(&proposals[b.3 as usize].correspondences)
         })
     });
-    let founders = keys.len();
-    let proposals: Vec<Proposal> = keys
-        .iter()
-        .map(|k| proposals[k.3 as usize])
-        .chain(proposals.iter().copied().filter(|p| p.score < founding))
-        .collect();
+    let proposals_in = proposals;
+    let proposals: Vec<Proposal> = keys.iter().map(|k| proposals_in[k.3 as usize]).collect();
     let cell = c.cluster_distance_m.max(1e-3);
     let key = |t: &Vector2<f64>| (floor_i64(t.x / cell), floor_i64(t.y / cell));
     /// A cluster while proposals are assigned: its first (best) proposal and the tallies.
@@ -1369,8 +1427,8 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
     // their own: a multiplicative hash of the cell, not SipHash, and each cell's clusters chained
     // through the tallies (first, last) instead of a vector per cell.
     let mut grid: HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>> =
-        HashMap::with_capacity_and_hasher(founders, Default::default());
-    let mut tallies: Vec<Tally> = Vec::with_capacity(founders);
+        HashMap::with_capacity_and_hasher(proposals.len(), Default::default());
+    let mut tallies: Vec<Tally> = Vec::with_capacity(proposals.len());
     let max_distance_sq = c.cluster_distance_m * c.cluster_distance_m;
     // Headings within the tolerance have a rotation between them whose cosine is at least the
     // tolerance's: a dot product instead of an `atan2` per proposal.
@@ -1378,12 +1436,14 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
     let same_heading = |a: &UnitComplex<f64>, b: &UnitComplex<f64>| {
         c.cluster_angle_rad >= PI || a.re * b.re + a.im * b.im >= min_cos
     };
-    for (i, p) in proposals.iter().enumerate() {
+    // The first cluster within the tolerances, in the order of the 3 x 3 cells around `(kx, ky)`
+    // and, within a cell, of creation.
+    let find = |grid: &HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>>,
+                tallies: &[Tally],
+                (kx, ky): (i64, i64),
+                p: &Proposal| {
         let t = p.map_from_laser.translation.vector;
-        let rotation = p.map_from_laser.rotation;
-        let (kx, ky) = key(&t);
-        let mut found = None;
-        'search: for dx in -1..=1 {
+        for dx in -1..=1 {
             for dy in -1..=1 {
                 let Some(&(head, _)) = grid.get(&(kx + dx, ky + dy)) else {
                     continue;
@@ -1392,42 +1452,59 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
                 while h != NONE {
                     let q = &tallies[h as usize];
                     if (q.translation - t).norm_squared() <= max_distance_sq
-                        && same_heading(&q.rotation, &rotation)
+                        && same_heading(&q.rotation, &p.map_from_laser.rotation)
                     {
-                        found = Some(h as usize);
-                        break 'search;
+                        return Some(h as usize);
                     }
                     h = q.next;
                 }
             }
         }
-        match found {
-            Some(h) => {
-                tallies[h].votes += 1;
-                tallies[h].support += p.score;
+        None
+    };
+    let founder_cells: Vec<(i64, i64)> = proposals
+        .iter()
+        .map(|p| key(&p.map_from_laser.translation.vector))
+        .collect();
+    let mut near = NearCells::around(&founder_cells);
+    for (i, (p, &cell)) in proposals.iter().zip(&founder_cells).enumerate() {
+        if let Some(h) = find(&grid, &tallies, cell, p) {
+            tallies[h].votes += 1;
+            tallies[h].support += p.score;
+            continue;
+        }
+        let new = tallies.len() as u32;
+        match grid.entry(cell) {
+            Entry::Occupied(mut chain) => {
+                let last = chain.get().1;
+                tallies[last as usize].next = new;
+                chain.get_mut().1 = new;
             }
-            None if i >= founders => {}
-            None => {
-                let new = tallies.len() as u32;
-                match grid.entry((kx, ky)) {
-                    Entry::Occupied(mut chain) => {
-                        let last = chain.get().1;
-                        tallies[last as usize].next = new;
-                        chain.get_mut().1 = new;
-                    }
-                    Entry::Vacant(slot) => {
-                        slot.insert((new, new));
-                    }
-                }
-                tallies.push(Tally {
-                    first: i,
-                    translation: t,
-                    rotation,
-                    votes: 1,
-                    support: p.score,
-                    next: NONE,
-                });
+            Entry::Vacant(slot) => {
+                slot.insert((new, new));
             }
+        }
+        near.mark(cell);
+        tallies.push(Tally {
+            first: i,
+            translation: p.map_from_laser.translation.vector,
+            rotation: p.map_from_laser.rotation,
+            votes: 1,
+            support: p.score,
+            next: NONE,
+        });
+    }
+    // The others, in the order they were proposed, join a cluster or nothing. Most join nothing
+    // (93-95 % on the cases' and logs' queries, 2026-12-18): a cell near no cluster skips the
+    // search.
+    for p in proposals_in.iter().filter(|p| p.score < founding) {
+        let cell = key(&p.map_from_laser.translation.vector);
+        if !near.contains(cell) {
+            continue;
+        }
+        if let Some(h) = find(&grid, &tallies, cell, p) {
+            tallies[h].votes += 1;
+            tallies[h].support += p.score;
         }
     }
     // Ranking by support: a pose that many independent triangles and pairs agree on beats one lucky match.
@@ -1847,6 +1924,37 @@ mod tests {
         );
         assert!(wider > 1.0, "{wider}");
         assert!(few.iter().all(|v| field.at_point(v).unwrap() as f64 >= 0.3));
+    }
+
+    #[test]
+    fn near_cells_hold_exactly_the_cells_within_one_of_a_marked_cell() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..200 {
+            let cells: Vec<(i64, i64)> = (0..rng.random_range(1..20))
+                .map(|_| (rng.random_range(-30..30), rng.random_range(-30..30)))
+                .collect();
+            let mut near = NearCells::around(&cells);
+            let marked: Vec<(i64, i64)> = cells
+                .iter()
+                .copied()
+                .filter(|_| rng.random_bool(0.5))
+                .collect();
+            for &c in &marked {
+                near.mark(c);
+            }
+            for x in -35..35 {
+                for y in -35..35 {
+                    let expected = marked
+                        .iter()
+                        .any(|&(mx, my)| (mx - x).abs() <= 1 && (my - y).abs() <= 1);
+                    assert_eq!(near.contains((x, y)), expected, "{x} {y} {marked:?}");
+                }
+            }
+        }
+        // Founders kilometres apart: no bits, every cell may hold a cluster.
+        let far = NearCells::around(&[(0, 0), (1 << 20, 1 << 20)]);
+        assert!(far.contains((5, -7)) && far.contains((i64::MIN, i64::MAX)));
     }
 
     #[test]
