@@ -483,16 +483,28 @@ impl IcpMap {
         let mut last = None;
         // The lookup grid while the approximate phase lasts.
         let mut approximate = self.lookup.as_ref().filter(|_| c.approximate_until_m > 0.0);
+        let mut similarity = FeatureSimilarity::new(scan_features.len());
         // The cost per residual of the last 4 iterations of this phase at the final distance.
         let mut costs = [0.0; 4];
         let mut counted = 0;
         for _ in 0..c.max_iterations {
             iterations += 1;
             let step = match approximate {
-                Some(lookup) => {
-                    self.linearize_approximate(lookup, scan_points, scan_features, &x, max_distance)
-                }
-                None => self.linearize(scan_points, scan_features, &x, max_distance),
+                Some(lookup) => self.linearize_approximate(
+                    lookup,
+                    scan_points,
+                    scan_features,
+                    &mut similarity,
+                    &x,
+                    max_distance,
+                ),
+                None => self.linearize(
+                    scan_points,
+                    scan_features,
+                    &mut similarity,
+                    &x,
+                    max_distance,
+                ),
             };
             if step.correspondences < c.min_correspondences {
                 return None;
@@ -555,6 +567,7 @@ impl IcpMap {
         let end = self.linearize(
             scan_points,
             scan_features,
+            &mut FeatureSimilarity::new(scan_features.len()),
             &alignment.state,
             alignment.statistics_distance_m,
         );
@@ -600,6 +613,7 @@ impl IcpMap {
         lookup: &NearestLookup,
         scan_points: &[Point2<f64>],
         scan_features: &[Feature],
+        similarity: &mut FeatureSimilarity,
         x: &Vector3<f64>,
         max_distance: f64,
     ) -> Linearization {
@@ -612,7 +626,7 @@ impl IcpMap {
         if stride > 1 {
             out.scale_dense(stride);
         }
-        self.add_features(scan_features, x, &mut out);
+        self.add_features(scan_features, similarity, x, &mut out);
         out
     }
 
@@ -620,6 +634,7 @@ impl IcpMap {
         &self,
         scan_points: &[Point2<f64>],
         scan_features: &[Feature],
+        similarity: &mut FeatureSimilarity,
         x: &Vector3<f64>,
         max_distance: f64,
     ) -> Linearization {
@@ -627,7 +642,7 @@ impl IcpMap {
             let nearest = self.nearest_point(q)?;
             Some((self.points[nearest], self.normals[nearest]))
         });
-        self.add_features(scan_features, x, &mut out);
+        self.add_features(scan_features, similarity, x, &mut out);
         out
     }
 
@@ -661,13 +676,19 @@ impl IcpMap {
     }
 
     /// The keypoint correspondences of one linearization (weighted by descriptor similarity).
-    fn add_features(&self, scan_features: &[Feature], x: &Vector3<f64>, out: &mut Linearization) {
+    fn add_features(
+        &self,
+        scan_features: &[Feature],
+        similarity: &mut FeatureSimilarity,
+        x: &Vector3<f64>,
+        out: &mut Linearization,
+    ) {
         let c = &self.config;
         let (sin, cos) = x.z.sin_cos();
         let transform =
             |p: &Point2<f64>| Point2::new(cos * p.x - sin * p.y + x.x, sin * p.x + cos * p.y + x.y);
         if let (Some(grid), true) = (&self.feature_grid, c.feature_gain > 0.0) {
-            for f in scan_features {
+            for (k, f) in scan_features.iter().enumerate() {
                 let q = transform(&f.position);
                 let Some(nearest) = grid.nearest_within(&q, &self.features) else {
                     continue;
@@ -676,15 +697,16 @@ impl IcpMap {
                 if target.descriptor.len() != f.descriptor.len() {
                     continue;
                 }
-                // Paper: w = 1/C with C the squared descriptor distance.
-                let descriptor_distance: f64 = target
-                    .descriptor
-                    .iter()
-                    .zip(&f.descriptor)
-                    .map(|(a, b)| (a - b) * (a - b))
-                    .sum();
-                let inverse =
-                    (1.0 / descriptor_distance.max(1e-12)).min(c.max_inverse_descriptor_distance);
+                let inverse = similarity.inverse(k, nearest, || {
+                    // Paper: w = 1/C with C the squared descriptor distance.
+                    let descriptor_distance: f64 = target
+                        .descriptor
+                        .iter()
+                        .zip(&f.descriptor)
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum();
+                    (1.0 / descriptor_distance.max(1e-12)).min(c.max_inverse_descriptor_distance)
+                });
                 let error = q - target.position;
                 let w = c.feature_gain * inverse * cauchy(error.norm(), c.kernel_scale_m * 2.0);
                 let rp = Vector2::new(q.x - x.x, q.y - x.y);
@@ -693,6 +715,30 @@ impl IcpMap {
                 out.feature_pairs += 1;
             }
         }
+    }
+}
+
+/// Per scan feature, the map feature it last paired with and their 1/C: a refinement's iterations
+/// mostly pair a scan keypoint with the same map keypoint, whose 32-value descriptor (256 bytes
+/// elsewhere on the heap) then need not be read again.
+struct FeatureSimilarity {
+    last: Vec<(usize, f64)>,
+}
+
+impl FeatureSimilarity {
+    fn new(scan_features: usize) -> Self {
+        Self {
+            last: vec![(usize::MAX, 0.0); scan_features],
+        }
+    }
+
+    /// 1/C of scan feature `scan` and map feature `map`, from `compute` unless it was the last pair.
+    fn inverse(&mut self, scan: usize, map: usize, compute: impl FnOnce() -> f64) -> f64 {
+        let (last_map, last_inverse) = &mut self.last[scan];
+        if *last_map != map {
+            (*last_map, *last_inverse) = (map, compute());
+        }
+        *last_inverse
     }
 }
 
