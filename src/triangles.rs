@@ -336,6 +336,11 @@ struct MapPair {
 /// Buckets of half or a third of the tolerances (2026-12-18, the ACES case's queries) gave the same
 /// hypotheses with the pair stage at about 1.1x and 1.3x the time: its time is in the 12 thousand
 /// proposals per scan (each scored, fitted and then clustered), not in the buckets' inspection.
+/// Nor is it in the proposals below `min_founding_score` (3 in 4, and 93-95 % of them join no
+/// cluster): proposing only from 0.6 up left the hypotheses' time on Intel as it was (2026-12-18,
+/// evening). What remains is the reads of bucket starts and first records, scattered over the
+/// index (6 MB of pairs on ACES). Buckets with the distance cells inside the direction bins, so
+/// that a look-up's three cells lie side by side, gave no measurable gain.
 #[derive(Debug, Clone)]
 struct PairIndex {
     /// Sorted by bucket, then by ends.
@@ -1145,7 +1150,11 @@ impl MapFeatures {
 /// triangles a lookup inspects pass the tolerances (2026-12-17, per query: 20 thousand inspected for
 /// 80 matches on the Intel case, 35 thousand for 134 on ACES). Runs keyed on the second vertex's bin
 /// too (three times the runs to binary-search, fewer triangles inspected) gave the same answers at
-/// the same hypothesis time, 1.00-1.02x.
+/// the same hypothesis time, 1.00-1.02x. Two more, 2026-12-18 (evening; the hypothesis stage alone
+/// on the report's queries of Intel, ACES and freiburg-079, the minimum of 7 runs): a branch-free
+/// count of a short run's third sides instead of the two binary searches, the same time (the
+/// search's time is the first read of the run, not its steps); the third side's cell beside the
+/// direction codes in one 8-byte array instead of two, 1.05x.
 #[derive(Debug, Clone)]
 struct TriangleRuns {
     first: i32,
@@ -1693,13 +1702,41 @@ pub fn virtual_scan(
 ) -> Scan {
     let n = c.virtual_beams;
     let increment = 2.0 * PI / n as f64;
-    let ranges = (0..n)
+    let res = grid.resolution_m();
+    let min_step = 0.5 * res;
+    let mut ranges = vec![f32::INFINITY; n];
+    // Sphere tracing to the first occupied cell, the beams in turn, one step each per round (as
+    // in `Verifier::trace_next`: each step waits on the distance read before it, and the reads of
+    // different beams overlap). Every beam takes the steps it would take alone.
+    let mut marching: Vec<(usize, Vector2<f64>, f64)> = (0..n)
         .map(|i| {
             let a = -PI + i as f64 * increment;
-            cast(field, grid.resolution_m(), origin, a, c.virtual_range_max_m)
-                .map_or(f32::INFINITY, |r| r as f32)
+            (i, Vector2::new(a.cos(), a.sin()), 0.0)
         })
         .collect();
+    while !marching.is_empty() {
+        let mut k = 0;
+        while k < marching.len() {
+            let (i, u, t) = &mut marching[k];
+            let done = *t > c.virtual_range_max_m
+                || match field.at_point(&(origin + *u * *t)) {
+                    None => true,
+                    Some(d) if d as f64 <= 0.0 => {
+                        ranges[*i] = *t as f32;
+                        true
+                    }
+                    Some(d) => {
+                        *t += (d as f64 - 1.5 * res).max(min_step);
+                        false
+                    }
+                };
+            if done {
+                marching.swap_remove(k);
+            } else {
+                k += 1;
+            }
+        }
+    }
     Scan {
         stamp_s: 0.0,
         angle_min_rad: -PI,
@@ -1708,27 +1745,6 @@ pub fn virtual_scan(
         range_max_m: c.virtual_range_max_m,
         ranges_m: ranges,
     }
-}
-
-/// Range [m] of the first occupied cell along a ray, by sphere tracing.
-fn cast(
-    field: &DistanceField,
-    res: f64,
-    origin: &Point2<f64>,
-    angle: f64,
-    range_max_m: f64,
-) -> Option<f64> {
-    let u = Vector2::new(angle.cos(), angle.sin());
-    let min_step = 0.5 * res;
-    let mut t = 0.0;
-    while t <= range_max_m {
-        let d = field.at_point(&(origin + u * t))? as f64;
-        if d <= 0.0 {
-            return Some(t);
-        }
-        t += (d - 1.5 * res).max(min_step);
-    }
-    None
 }
 
 /// Merges observations: seeds in order of support (direction-compatible observations within

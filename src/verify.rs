@@ -214,6 +214,12 @@ enum Hit {
 }
 
 /// The map side of verification, built once per map.
+///
+/// Measured and not adopted (2026-12-18, evening): the endpoint tests read from bit masks of the
+/// cells that count as hits (strict, near unknown) and as the coarse ranking's, 217 KB each on
+/// ACES instead of the field's 7 MB. The same answers, but the cache misses moved to the sphere
+/// tracing, which had found the endpoints' cells warm: the hypotheses 0.95x, the refinement and
+/// the decision 1.05-1.3x, the fast path no faster.
 #[derive(Debug, Clone)]
 pub struct Verifier {
     grid: OccupancyGrid,
