@@ -1065,6 +1065,7 @@ impl MapFeatures {
         // Which side is shortest can differ between scan and map when two sides are within tolerance:
         // every cyclic rotation whose first side could be the shortest is looked up.
         let shortest = canon.sides_m[0];
+        let mut windows: Vec<std::ops::Range<usize>> = Vec::new();
         for rot in 0..3 {
             let sides = [0, 1, 2].map(|k| canon.sides_m[(k + rot) % 3]);
             if sides[0] > shortest + 2.0 * tol {
@@ -1089,10 +1090,29 @@ impl MapFeatures {
                         .map(move |bin| self.runs.get(c0, c1, bin))
                 })
             });
-            for run in runs {
+            // The runs first, then the middles of their third sides, then the searches: the reads
+            // of each stage are independent of one another, so their cache misses overlap.
+            windows.clear();
+            windows.extend(runs.filter(|run| !run.is_empty()));
+            let touched = windows.iter().fold(0i32, |sum, run| {
+                sum.wrapping_add(self.third_cells[(run.start + run.end) / 2])
+            });
+            std::hint::black_box(touched);
+            for run in windows.iter_mut() {
                 let thirds = &self.third_cells[run.clone()];
                 let from = run.start + thirds.partition_point(|&c| c < lo[2]);
                 let to = run.start + thirds.partition_point(|&c| c <= hi[2]);
+                *run = from..to;
+            }
+            let touched = windows
+                .iter()
+                .filter(|w| !w.is_empty())
+                .fold(0u8, |sum, w| {
+                    sum.wrapping_add(self.direction_codes[w.start][0])
+                });
+            std::hint::black_box(touched);
+            for window in windows.iter() {
+                let (from, to) = (window.start, window.end);
                 for (tri, code) in self.triangles[from..to]
                     .iter()
                     .zip(&self.direction_codes[from..to])
