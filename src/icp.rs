@@ -762,7 +762,9 @@ struct NearestLookup {
     /// a copy of each list's points beside its indices, 1.06-1.15x over three, 2026-12-18. Two
     /// thirds of the lookups on the cases' queries read a list: of 2 points for 29 %, 3 for 16 %,
     /// 4 or more for 22 %. Storing both grids in 4 x 4-cell tiles, one cache line each, gave the
-    /// same answers with no measurable gain over two alternating runs, 2026-12-18.)
+    /// same answers with no measurable gain over two alternating runs, 2026-12-18. Nor did each
+    /// cell's entry beside its `own` one, so that the exact phase finds the lines the approximate
+    /// phase read: three alternating runs, 2026-12-18, evening.)
     neighbourhood: Vec<u32>,
     /// Per cell, the point nearest to its centre (`u32::MAX` beyond the padding): the approximate
     /// phase's correspondence ([`IcpConfig::approximate_until_m`]), at most half a cell diagonal

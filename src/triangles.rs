@@ -360,7 +360,8 @@ struct PairIndex {
 /// Bins of a map pair's own direction (`base_rad`) modulo 180 degrees, the innermost key of the
 /// pair buckets: a scan pair reads only the bins whose headings the scan's [`HeadingMask`] may allow.
 /// Same hypotheses; on the ACES case's queries (2026-12-18, three alternating runs) the hypotheses
-/// took 0.92-0.95x the time, Intel 0.97x.
+/// took 0.92-0.95x the time, Intel 0.97x. 36 bins instead (2026-12-18, night: the same hypotheses,
+/// twice the bucket starts): the hypothesis stage alone no faster, 1.0-1.1x.
 const BASE_BINS: usize = 18;
 
 /// The base bin of a direction [rad].
