@@ -1415,7 +1415,7 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
         bits ^ (((bits >> 63) as u64) >> 1) as i64
     };
     // Proposals below `min_founding_score` join clusters but found none: they are left out of the
-    // sort and appended after the sorted ones.
+    // sort and assigned after the founders, in the order they were proposed.
     let founding = c.min_founding_score;
     let mut keys: Vec<(i64, i64, i64, u32)> = proposals
         .iter()
@@ -1438,8 +1438,7 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
                 .cmp(&proposals[b.3 as usize].correspondences)
         })
     });
-    let proposals_in = proposals;
-    let proposals: Vec<Proposal> = keys.iter().map(|k| proposals_in[k.3 as usize]).collect();
+    let founders: Vec<Proposal> = keys.iter().map(|k| proposals[k.3 as usize]).collect();
     let cell = c.cluster_distance_m.max(1e-3);
     let key = |t: &Vector2<f64>| (floor_i64(t.x / cell), floor_i64(t.y / cell));
     /// A cluster while proposals are assigned: its first (best) proposal and the tallies.
@@ -1457,8 +1456,8 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
     // their own: a multiplicative hash of the cell, not SipHash, and each cell's clusters chained
     // through the tallies (first, last) instead of a vector per cell.
     let mut grid: HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>> =
-        HashMap::with_capacity_and_hasher(proposals.len(), Default::default());
-    let mut tallies: Vec<Tally> = Vec::with_capacity(proposals.len());
+        HashMap::with_capacity_and_hasher(founders.len(), Default::default());
+    let mut tallies: Vec<Tally> = Vec::with_capacity(founders.len());
     let max_distance_sq = c.cluster_distance_m * c.cluster_distance_m;
     // Headings within the tolerance have a rotation between them whose cosine is at least the
     // tolerance's: a dot product instead of an `atan2` per proposal.
@@ -1492,12 +1491,12 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
         }
         None
     };
-    let founder_cells: Vec<(i64, i64)> = proposals
+    let founder_cells: Vec<(i64, i64)> = founders
         .iter()
         .map(|p| key(&p.map_from_laser.translation.vector))
         .collect();
     let mut near = NearCells::around(&founder_cells);
-    for (i, (p, &cell)) in proposals.iter().zip(&founder_cells).enumerate() {
+    for (i, (p, &cell)) in founders.iter().zip(&founder_cells).enumerate() {
         if let Some(h) = find(&grid, &tallies, cell, p) {
             tallies[h].votes += 1;
             tallies[h].support += p.score;
@@ -1527,7 +1526,7 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
     // The others, in the order they were proposed, join a cluster or nothing. Most join nothing
     // (93-95 % on the cases' and logs' queries, 2026-12-18): a cell near no cluster skips the
     // search.
-    for p in proposals_in.iter().filter(|p| p.score < founding) {
+    for p in proposals.iter().filter(|p| p.score < founding) {
         let cell = key(&p.map_from_laser.translation.vector);
         if !near.contains(cell) {
             continue;
@@ -1549,9 +1548,9 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
         tb.support
             .total_cmp(&ta.support)
             .then(
-                proposals[tb.first]
+                founders[tb.first]
                     .score
-                    .total_cmp(&proposals[ta.first].score),
+                    .total_cmp(&founders[ta.first].score),
             )
             .then(tb.votes.cmp(&ta.votes))
             .then(a.cmp(&b))
@@ -1565,7 +1564,7 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
         .iter()
         .map(|&k| {
             let t = &tallies[k];
-            let p = &proposals[t.first];
+            let p = &founders[t.first];
             Hypothesis {
                 map_from_laser: p.map_from_laser,
                 score: p.score,
