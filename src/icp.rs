@@ -1205,11 +1205,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let scan = noisy_scan(&map_points, &truth, &mut rng);
         for _ in 0..10 {
-            let start = pose2(
-                truth.translation.x + rng.random_range(-0.3..0.3),
-                truth.translation.y + rng.random_range(-0.3..0.3),
-                truth.rotation.angle() + rng.random_range(-0.08..0.08),
-            );
+            let start = perturbed(&truth, &mut rng);
             let result = icp.refine(&scan, &[], &start).unwrap();
             let (dt, dr) = pose_error(&result.map_from_laser, &truth);
             assert!(dt < 0.02 && dr < 0.005, "from {start:?}: {dt} m {dr} rad");
@@ -1221,6 +1217,15 @@ mod tests {
 
     /// The scan of [`walls`] seen from `truth`: every third wall point, with 1 cm of noise drawn
     /// from `rng`, in the laser frame.
+    /// `truth` moved by up to 0.3 m along each axis and turned by up to 0.08 rad: an ICP start.
+    fn perturbed(truth: &Pose2, rng: &mut impl Rng) -> Pose2 {
+        pose2(
+            truth.translation.x + rng.random_range(-0.3..0.3),
+            truth.translation.y + rng.random_range(-0.3..0.3),
+            truth.rotation.angle() + rng.random_range(-0.08..0.08),
+        )
+    }
+
     fn noisy_scan(
         map_points: &[Point2<f64>],
         truth: &Pose2,
@@ -1261,11 +1266,7 @@ mod tests {
             let phased = IcpMap::new(map_points.clone(), vec![], config).unwrap();
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
             for _ in 0..10 {
-                let start = pose2(
-                    truth.translation.x + rng.random_range(-0.3..0.3),
-                    truth.translation.y + rng.random_range(-0.3..0.3),
-                    truth.rotation.angle() + rng.random_range(-0.08..0.08),
-                );
+                let start = perturbed(&truth, &mut rng);
                 let a = phased.refine(&scan, &[], &start).unwrap();
                 let b = exact.refine(&scan, &[], &start).unwrap();
                 let (dt, dr) = pose_error(&a.map_from_laser, &b.map_from_laser);

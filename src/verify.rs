@@ -641,6 +641,15 @@ mod tests {
     }
 
     /// Ray casts a 360-beam scan in `grid` from `map_from_laser` by marching.
+    /// A pose in or around `room()`, at any heading: lasers inside, in walls and outside.
+    fn random_pose_around_the_room(rng: &mut impl Rng) -> Pose2 {
+        pose2(
+            rng.random_range(-1.0..11.0),
+            rng.random_range(-1.0..5.0),
+            rng.random_range(-3.2..3.2),
+        )
+    }
+
     fn simulate(grid: &OccupancyGrid, map_from_laser: &Pose2) -> Scan {
         let n = 360;
         let inc = 2.0 * std::f64::consts::PI / n as f64;
@@ -739,11 +748,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let mut penalised = 0;
         for _ in 0..300 {
-            let pose = pose2(
-                rng.random_range(-1.0..11.0),
-                rng.random_range(-1.0..5.0),
-                rng.random_range(-3.2..3.2),
-            );
+            let pose = random_pose_around_the_room(&mut rng);
             let score = verifier.score(&scan, &pose);
             let (bound, strict_bound) = verifier.score_bounds(&scan, &pose);
             assert!(bound >= score.score, "{bound} < {score:?}");
@@ -770,11 +775,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         let mut tightened_early = 0;
         for _ in 0..300 {
-            let pose = pose2(
-                rng.random_range(-1.0..11.0),
-                rng.random_range(-1.0..5.0),
-                rng.random_range(-3.2..3.2),
-            );
+            let pose = random_pose_around_the_room(&mut rng);
             let full = verifier.score(&scan, &pose);
             let mut progress = verifier.start_score(&scan, &pose);
             // Begun, it is the cheap bound.
