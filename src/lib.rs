@@ -35,6 +35,7 @@ pub mod error;
 pub mod eval;
 pub mod geometry;
 pub mod heading_prior;
+pub mod huge_pages;
 pub mod icp;
 pub mod io;
 pub mod keypoints;

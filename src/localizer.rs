@@ -528,7 +528,14 @@ struct Candidate {
 
 impl MapIndex {
     /// Builds everything a query needs from the map, once.
+    ///
+    /// Its large arrays go on huge pages where the binary's allocator can
+    /// ([`crate::huge_pages`]).
     pub fn build(grid: &OccupancyGrid, config: &LocalizerConfig) -> Result<Self, ConfigError> {
+        crate::huge_pages::with_huge_pages(|| Self::build_on(grid, config))
+    }
+
+    fn build_on(grid: &OccupancyGrid, config: &LocalizerConfig) -> Result<Self, ConfigError> {
         config.layering.validate()?;
         let resampler = Resampler::new(config.resample)?;
         let detector = KeypointDetector::new(config.keypoints)?;

@@ -20,6 +20,10 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
+// The index's look-up arrays on huge pages: fewer TLB misses in every query's random reads.
+#[global_allocator]
+static ALLOCATOR: cifloc::huge_pages::HugePageAlloc = cifloc::huge_pages::HugePageAlloc;
+
 #[derive(Parser, Debug)]
 #[command(
     name = "localize-scan",
