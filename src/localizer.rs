@@ -703,28 +703,29 @@ impl MapIndex {
             .iter()
             .map(|h| h.map_from_laser)
             .collect();
-        if l.promoted_cif_hypotheses > 0 && hypotheses.len() > by_support {
+        let promote = l.promoted_cif_hypotheses;
+        if promote > 0 && hypotheses.len() > by_support {
             let endpoints: Vec<Point2<f64>> =
                 scan.endpoints().into_iter().map(|(_, p)| p).collect();
-            let mut coarse: Vec<(f64, &Hypothesis)> = hypotheses[by_support..]
-                .iter()
-                .map(|h| {
-                    let share = self.verifier.coarse_hit_fraction(
-                        &endpoints,
-                        &h.map_from_laser,
-                        l.prerank_hit_distance_m,
-                    );
-                    (share, h)
-                })
-                .collect();
-            // Stable: equal shares keep the support order.
-            coarse.sort_by(|a, b| b.0.total_cmp(&a.0));
-            poses.extend(
-                coarse
-                    .iter()
-                    .take(l.promoted_cif_hypotheses)
-                    .map(|(_, h)| h.map_from_laser),
-            );
+            // The best `promote` so far by their endpoint counts, best first. Equal counts keep the
+            // support order, so a later hypothesis gets in only by counting more than the last one
+            // kept, and is given up as soon as it cannot.
+            let mut promoted: Vec<(usize, Pose2)> = Vec::with_capacity(promote + 1);
+            for h in &hypotheses[by_support..] {
+                let to_beat = (promoted.len() == promote).then(|| promoted[promote - 1].0);
+                let Some(hits) = self.verifier.coarse_hits(
+                    &endpoints,
+                    &h.map_from_laser,
+                    l.prerank_hit_distance_m,
+                    to_beat,
+                ) else {
+                    continue;
+                };
+                let at = promoted.partition_point(|&(kept, _)| kept >= hits);
+                promoted.insert(at, (hits, h.map_from_laser));
+                promoted.truncate(promote);
+            }
+            poses.extend(promoted.iter().map(|&(_, pose)| pose));
         }
         poses
     }

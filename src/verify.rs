@@ -413,19 +413,43 @@ impl Verifier {
         map_from_laser: &Pose2,
         distance_m: f64,
     ) -> f64 {
-        let laser = Point2::from(map_from_laser.translation.vector);
-        if endpoints.is_empty() || !self.laser_may_stand(&laser) {
-            return 0.0;
+        match self.coarse_hits(endpoints, map_from_laser, distance_m, None) {
+            Some(hits) if !endpoints.is_empty() => hits as f64 / endpoints.len() as f64,
+            _ => 0.0,
         }
-        let hits = endpoints
-            .iter()
-            .filter(|p| {
-                self.distances
-                    .at_point(&(map_from_laser * *p))
-                    .is_some_and(|d| d as f64 <= distance_m)
-            })
-            .count();
-        hits as f64 / endpoints.len() as f64
+    }
+
+    /// The count behind [`coarse_hit_fraction`](Self::coarse_hit_fraction), when it exceeds
+    /// `to_beat`; `None` as soon as the endpoints left cannot take it past `to_beat`. A ranking that
+    /// keeps only the best few counts passes the last one it keeps: most poses are given up after a
+    /// fraction of their endpoints, and the ranking is the one over full counts.
+    pub fn coarse_hits(
+        &self,
+        endpoints: &[Point2<f64>],
+        map_from_laser: &Pose2,
+        distance_m: f64,
+        to_beat: Option<usize>,
+    ) -> Option<usize> {
+        let can_beat = |hits: usize, left: usize| to_beat.is_none_or(|beat| hits + left > beat);
+        let laser = Point2::from(map_from_laser.translation.vector);
+        if !self.laser_may_stand(&laser) {
+            return can_beat(0, 0).then_some(0);
+        }
+        let mut hits = 0;
+        for (i, p) in endpoints.iter().enumerate() {
+            if !can_beat(hits, endpoints.len() - i) {
+                return None;
+            }
+            let end = map_from_laser * *p;
+            if self
+                .distances
+                .at_point(&end)
+                .is_some_and(|d| d as f64 <= distance_m)
+            {
+                hits += 1;
+            }
+        }
+        can_beat(hits, 0).then_some(hits)
     }
 
     /// Whether the laser may stand at `laser` for scoring: in free space and at least
@@ -738,6 +762,16 @@ mod tests {
         assert_eq!(at(&pose2(0.0, 2.0, 0.0)), 0.0);
         assert_eq!(at(&pose2(-5.0, 2.0, 0.0)), 0.0);
         assert_eq!(verifier.coarse_hit_fraction(&[], &truth, 0.3), 0.0);
+        // The count to beat: the full count when it is beaten, nothing when it is not.
+        for pose in [truth, near, far, pose2(0.0, 2.0, 0.0)] {
+            let hits = verifier.coarse_hits(&endpoints, &pose, 0.3, None).unwrap();
+            assert_eq!(hits as f64 / endpoints.len() as f64, at(&pose));
+            for to_beat in [0, hits.saturating_sub(1), hits, hits + 1, endpoints.len()] {
+                let expected = (hits > to_beat).then_some(hits);
+                let counted = verifier.coarse_hits(&endpoints, &pose, 0.3, Some(to_beat));
+                assert_eq!(counted, expected, "{pose:?} {hits} {to_beat}");
+            }
+        }
     }
 
     #[test]
