@@ -618,11 +618,18 @@ impl IcpMap {
         max_distance: f64,
     ) -> Linearization {
         let stride = self.config.approximate_stride.max(1);
-        let mut out = self.linearize_points(scan_points, stride, x, max_distance, |q| {
-            let [px, py, nx, ny] = self.packed[lookup.own(q)?];
-            let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
-            Some((Point2::new(px as f64, py as f64), normal))
-        });
+        let mut out = self.linearize_points(
+            scan_points,
+            stride,
+            x,
+            max_distance,
+            |q| lookup.own_entry(q),
+            |entry, _| {
+                let [px, py, nx, ny] = *self.packed.get(entry as usize)?;
+                let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
+                Some((Point2::new(px as f64, py as f64), normal))
+            },
+        );
         if stride > 1 {
             out.scale_dense(stride);
         }
@@ -638,32 +645,59 @@ impl IcpMap {
         x: &Vector3<f64>,
         max_distance: f64,
     ) -> Linearization {
-        let mut out = self.linearize_points(scan_points, 1, x, max_distance, |q| {
-            let nearest = self.nearest_point(q)?;
-            Some((self.points[nearest], self.normals[nearest]))
-        });
+        let target = |nearest: usize| (self.points[nearest], self.normals[nearest]);
+        let mut out = match &self.lookup {
+            Some(lookup) => self.linearize_points(
+                scan_points,
+                1,
+                x,
+                max_distance,
+                |q| lookup.neighbourhood_entry(q),
+                |entry, q| lookup.resolve(entry, q, &self.points).map(target),
+            ),
+            None => self.linearize_points(
+                scan_points,
+                1,
+                x,
+                max_distance,
+                |_| 0,
+                |_, q| self.nearest_point(q).map(target),
+            ),
+        };
         self.add_features(scan_features, similarity, x, &mut out);
         out
     }
 
     /// The dense terms of every `stride`-th scan point at pose `x`, each with the map point and
-    /// normal `correspondence` gives for its transformed position (dropped beyond `max_distance`).
+    /// normal that `resolve` gives for its transformed position and the entry `locate` read there
+    /// (dropped beyond `max_distance`). All points are located first, then resolved: each pass's
+    /// reads are independent of one another, so their cache misses overlap, where one pass would
+    /// have each point's second read wait for its first.
     fn linearize_points(
         &self,
         scan_points: &[Point2<f64>],
         stride: usize,
         x: &Vector3<f64>,
         max_distance: f64,
-        correspondence: impl Fn(&Point2<f64>) -> Option<(Point2<f64>, Option<Vector2<f64>>)>,
+        locate: impl Fn(&Point2<f64>) -> u32,
+        resolve: impl Fn(u32, &Point2<f64>) -> Option<(Point2<f64>, Option<Vector2<f64>>)>,
     ) -> Linearization {
         let c = &self.config;
         let (sin, cos) = x.z.sin_cos();
+        let transformed = |p: &Point2<f64>| {
+            let rp = Vector2::new(cos * p.x - sin * p.y, sin * p.x + cos * p.y);
+            (rp, Point2::new(rp.x + x.x, rp.y + x.y))
+        };
+        let entries: Vec<u32> = scan_points
+            .iter()
+            .step_by(stride)
+            .map(|p| locate(&transformed(p).1))
+            .collect();
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
-        for p in scan_points.iter().step_by(stride) {
-            let rp = Vector2::new(cos * p.x - sin * p.y, sin * p.x + cos * p.y);
-            let q = Point2::new(rp.x + x.x, rp.y + x.y);
-            let Some((target, normal)) = correspondence(&q) else {
+        for (p, &entry) in scan_points.iter().step_by(stride).zip(&entries) {
+            let (rp, q) = transformed(p);
+            let Some((target, normal)) = resolve(entry, &q) else {
                 continue;
             };
             let error = q - target;
@@ -898,21 +932,26 @@ impl NearestLookup {
         })
     }
 
-    /// The point nearest to the centre of `q`'s cell.
-    fn own(&self, q: &Point2<f64>) -> Option<usize> {
+    /// `q`'s cell's entry in `own`, the point nearest to the cell's centre (`u32::MAX` outside the
+    /// grid or beyond the padding).
+    fn own_entry(&self, q: &Point2<f64>) -> u32 {
         let inv = 1.0 / self.cell_m;
         let col = (q.x - self.min_corner.x) * inv;
         let row = (q.y - self.min_corner.y) * inv;
         if !(col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64) {
-            return None;
+            return u32::MAX;
         }
-        let entry = self.own[row as usize * self.width + col as usize];
-        (entry != u32::MAX).then_some(entry as usize)
+        self.own[row as usize * self.width + col as usize]
     }
 
     /// The nearest of the points stored in the 3 x 3 cells around `q`'s cell, by true distance:
     /// nearly always the exact nearest (the test measures how nearly).
     fn get(&self, q: &Point2<f64>, points: &[Point2<f64>]) -> Option<usize> {
+        self.resolve(self.neighbourhood_entry(q), q, points)
+    }
+
+    /// `q`'s cell's entry in `neighbourhood` (`u32::MAX` outside the grid or on its outer ring).
+    fn neighbourhood_entry(&self, q: &Point2<f64>) -> u32 {
         let inv = 1.0 / self.cell_m;
         let col = (q.x - self.min_corner.x) * inv;
         let row = (q.y - self.min_corner.y) * inv;
@@ -924,9 +963,13 @@ impl NearestLookup {
             && col < self.width as f64 - 1.0
             && row < self.height as f64 - 1.0)
         {
-            return None;
+            return u32::MAX;
         }
-        let entry = self.neighbourhood[row as usize * self.width + col as usize];
+        self.neighbourhood[row as usize * self.width + col as usize]
+    }
+
+    /// The point a `neighbourhood` entry names for `q`: itself, or the nearest of its list.
+    fn resolve(&self, entry: u32, q: &Point2<f64>, points: &[Point2<f64>]) -> Option<usize> {
         if entry == u32::MAX {
             return None;
         }
