@@ -413,8 +413,8 @@ impl IcpMap {
     /// within `feature_radius_m`.
     pub fn nearest_feature_distance(&self, q: &Point2<f64>) -> Option<f64> {
         let grid = self.feature_grid.as_ref()?;
-        let i = grid.nearest_within(q, &self.features)?;
-        Some((self.features[i].position - q).norm())
+        let (_, position) = grid.nearest_within(q)?;
+        Some((position - q).norm())
     }
 
     /// Number of map points indexed.
@@ -724,24 +724,28 @@ impl IcpMap {
         if let (Some(grid), true) = (&self.feature_grid, c.feature_gain > 0.0) {
             for (k, f) in scan_features.iter().enumerate() {
                 let q = transform(&f.position);
-                let Some(nearest) = grid.nearest_within(&q, &self.features) else {
+                let Some((nearest, target)) = grid.nearest_within(&q) else {
                     continue;
                 };
-                let target = &self.features[nearest];
-                if target.descriptor.len() != f.descriptor.len() {
-                    continue;
-                }
+                // The map feature itself is read only when its 1/C is not the last one's.
                 let inverse = similarity.inverse(k, nearest, || {
+                    let descriptor = &self.features[nearest].descriptor;
+                    if descriptor.len() != f.descriptor.len() {
+                        return f64::NAN;
+                    }
                     // Paper: w = 1/C with C the squared descriptor distance.
-                    let descriptor_distance: f64 = target
-                        .descriptor
+                    let descriptor_distance: f64 = descriptor
                         .iter()
                         .zip(&f.descriptor)
                         .map(|(a, b)| (a - b) * (a - b))
                         .sum();
                     (1.0 / descriptor_distance.max(1e-12)).min(c.max_inverse_descriptor_distance)
                 });
-                let error = q - target.position;
+                // Descriptors of different lengths are not compared.
+                if inverse.is_nan() {
+                    continue;
+                }
+                let error = q - target;
                 let w = c.feature_gain * inverse * cauchy(error.norm(), c.kernel_scale_m * 2.0);
                 let rp = Vector2::new(q.x - x.x, q.y - x.y);
                 out.add(error.x, Vector3::new(1.0, 0.0, -rp.y), w);
@@ -997,9 +1001,11 @@ struct FeatureGrid {
     cell_m: f64,
     width: usize,
     height: usize,
-    /// Cell `i` holds `items[starts[i]..starts[i + 1]]`, feature indices in increasing order.
+    /// Cell `i` holds `entries[starts[i]..starts[i + 1]]`, in increasing feature index.
     starts: Vec<u32>,
-    items: Vec<u32>,
+    /// Each feature's position beside its index: a query reads no feature (each one 40 bytes
+    /// elsewhere), and the three cells of a row are one run.
+    entries: Vec<(Point2<f64>, u32)>,
 }
 
 impl FeatureGrid {
@@ -1041,10 +1047,10 @@ impl FeatureGrid {
             starts[i] += starts[i - 1];
         }
         let mut next = starts.clone();
-        let mut items = vec![0u32; starts[cells] as usize];
+        let mut entries = vec![(Point2::origin(), 0u32); starts[cells] as usize];
         for (i, f) in features.iter().enumerate().filter(|(_, f)| finite(f)) {
             let cell = cell_of(&f.position);
-            items[next[cell] as usize] = i as u32;
+            entries[next[cell] as usize] = (f.position, i as u32);
             next[cell] += 1;
         }
         Some(Self {
@@ -1053,12 +1059,13 @@ impl FeatureGrid {
             width,
             height,
             starts,
-            items,
+            entries,
         })
     }
 
-    /// The feature nearest to `q` among those within the radius (the lowest index on a tie).
-    fn nearest_within(&self, q: &Point2<f64>, features: &[Feature]) -> Option<usize> {
+    /// The feature nearest to `q` among those within the radius (the lowest index on a tie), and
+    /// its position.
+    fn nearest_within(&self, q: &Point2<f64>) -> Option<(usize, Point2<f64>)> {
         let col = floor_i64((q.x - self.min_corner.x) / self.cell_m);
         let row = floor_i64((q.y - self.min_corner.y) / self.cell_m);
         let (w, h) = (self.width as i64, self.height as i64);
@@ -1066,21 +1073,21 @@ impl FeatureGrid {
             return None;
         }
         let r2 = self.cell_m * self.cell_m;
-        let mut best: Option<(f64, u32)> = None;
+        let (first, last) = ((col - 1).max(0) as usize, (col + 1).min(w - 1) as usize);
+        let mut best: Option<(f64, u32, Point2<f64>)> = None;
         for r in (row - 1).max(0)..=(row + 1).min(h - 1) {
-            for c in (col - 1).max(0)..=(col + 1).min(w - 1) {
-                let cell = (r * w + c) as usize;
-                let range = self.starts[cell] as usize..self.starts[cell + 1] as usize;
-                for &i in &self.items[range] {
-                    let d = features[i as usize].position - q;
-                    let d2 = d.x * d.x + d.y * d.y;
-                    if d2 <= r2 && best.is_none_or(|(b, j)| d2 < b || (d2 == b && i < j)) {
-                        best = Some((d2, i));
-                    }
+            let row_start = r as usize * self.width;
+            let range =
+                self.starts[row_start + first] as usize..self.starts[row_start + last + 1] as usize;
+            for &(p, i) in &self.entries[range] {
+                let d = p - q;
+                let d2 = d.x * d.x + d.y * d.y;
+                if d2 <= r2 && best.is_none_or(|(b, j, _)| d2 < b || (d2 == b && i < j)) {
+                    best = Some((d2, i, p));
                 }
             }
         }
-        best.map(|(_, i)| i as usize)
+        best.map(|(_, i, p)| (i as usize, p))
     }
 }
 
@@ -1232,7 +1239,10 @@ mod tests {
                 .filter(|&(d2, _)| d2 <= radius * radius)
                 .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
                 .map(|(_, i)| i);
-            assert_eq!(grid.nearest_within(&q, &features), brute, "{q}");
+            assert_eq!(grid.nearest_within(&q).map(|(i, _)| i), brute, "{q}");
+            if let Some((i, p)) = grid.nearest_within(&q) {
+                assert_eq!(p, features[i].position);
+            }
             found += usize::from(brute.is_some());
         }
         assert!(found > 500, "{found}");
