@@ -20,6 +20,14 @@
 //!
 //! Without it, or elsewhere than Linux, [`with_huge_pages`] changes nothing.
 //!
+//! Measured 2026-12-18 (one thread, the same answers throughout): the fast path 0.96x on the
+//! cases' queries and 0.91-0.92x on the ACES log's (three alternating runs), indexing unchanged.
+//! Two earlier forms were slower. Huge pages for every large allocation, a query's too: the
+//! hypothesis stage took 1.14x on ACES, its proposal vectors (1-2 MB) each fresh pages the kernel
+//! zeroed; and the same without the advice, so it was the fresh pages, not the huge ones. A grown
+//! block copied into a fresh mapping instead of moved by `mremap`: keypoints and triangles took
+//! 1.2x to index (a fifth of it zeroing pages), 70-120 MB more memory.
+//!
 //! [`MapIndex::build`]: crate::localizer::MapIndex::build
 
 use std::alloc::{GlobalAlloc, Layout, System};
