@@ -340,7 +340,9 @@ struct MapPair {
 /// cluster): proposing only from 0.6 up left the hypotheses' time on Intel as it was (2026-12-18,
 /// evening). What remains is the reads of bucket starts and first records, scattered over the
 /// index (6 MB of pairs on ACES). Buckets with the distance cells inside the direction bins, so
-/// that a look-up's three cells lie side by side, gave no measurable gain.
+/// that a look-up's three cells lie side by side, gave no measurable gain; nor did gathering a
+/// look-up's geometric matches and touching their map keypoints' histograms and positions before
+/// scoring them (2026-12-18, late: the same hypotheses, four alternating runs of the cases).
 #[derive(Debug, Clone)]
 struct PairIndex {
     /// Sorted by bucket, then by ends.
