@@ -237,32 +237,31 @@ mod linux {
     }
 }
 
+/// A mapped block for `layout` when it wants huge pages and the system gives one, else `system`'s.
+fn map_or(layout: &Layout, system: impl FnOnce() -> *mut u8) -> *mut u8 {
+    if wants_huge_pages(layout) {
+        let ptr = linux::map(layout.size());
+        if !ptr.is_null() {
+            return ptr;
+        }
+    }
+    system()
+}
+
 // SAFETY: every block comes either from the system allocator or from a mapping of at least the
 // layout's size aligned to 2 MiB (so to any alignment up to it) that is registered in `MAPPED`
 // until it is freed; `dealloc` and `realloc` look a block up there and return it to where it
 // came from.
 unsafe impl GlobalAlloc for HugePageAlloc {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if wants_huge_pages(&layout) {
-            let ptr = linux::map(layout.size());
-            if !ptr.is_null() {
-                return ptr;
-            }
-        }
         // SAFETY: forwarded with the caller's guarantees.
-        unsafe { System.alloc(layout) }
+        map_or(&layout, || unsafe { System.alloc(layout) })
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         // A fresh mapping is zeroed by the kernel, page by page as it is first touched.
-        if wants_huge_pages(&layout) {
-            let ptr = linux::map(layout.size());
-            if !ptr.is_null() {
-                return ptr;
-            }
-        }
         // SAFETY: forwarded with the caller's guarantees.
-        unsafe { System.alloc_zeroed(layout) }
+        map_or(&layout, || unsafe { System.alloc_zeroed(layout) })
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
