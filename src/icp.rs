@@ -624,6 +624,7 @@ impl IcpMap {
             x,
             max_distance,
             |q| lookup.own_entry(q),
+            |_| {},
             |entry, _| {
                 let [px, py, nx, ny] = *self.packed.get(entry as usize)?;
                 let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
@@ -653,6 +654,7 @@ impl IcpMap {
                 x,
                 max_distance,
                 |q| lookup.neighbourhood_entry(q),
+                |entries| lookup.touch(entries, &self.points),
                 |entry, q| lookup.resolve(entry, q, &self.points).map(target),
             ),
             None => self.linearize_points(
@@ -661,6 +663,7 @@ impl IcpMap {
                 x,
                 max_distance,
                 |_| 0,
+                |_| {},
                 |_, q| self.nearest_point(q).map(target),
             ),
         };
@@ -680,6 +683,7 @@ impl IcpMap {
         x: &Vector3<f64>,
         max_distance: f64,
         locate: impl Fn(&Point2<f64>) -> u32,
+        warm: impl Fn(&[u32]),
         resolve: impl Fn(u32, &Point2<f64>) -> Option<(Point2<f64>, Option<Vector2<f64>>)>,
     ) -> Linearization {
         let c = &self.config;
@@ -693,6 +697,7 @@ impl IcpMap {
             .step_by(stride)
             .map(|p| locate(&transformed(p).1))
             .collect();
+        warm(&entries);
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
         for (p, &entry) in scan_points.iter().step_by(stride).zip(&entries) {
@@ -970,6 +975,22 @@ impl NearestLookup {
             return u32::MAX;
         }
         self.neighbourhood[row as usize * self.width + col as usize]
+    }
+
+    /// Reads the first point or list word each entry names, so that their misses overlap.
+    fn touch(&self, entries: &[u32], points: &[Point2<f64>]) {
+        let mut sum = 0.0;
+        for &entry in entries {
+            if entry == u32::MAX {
+                continue;
+            }
+            if entry & LIST == 0 {
+                sum += points[entry as usize].x;
+            } else {
+                sum += self.lists[(entry & !LIST) as usize] as f64;
+            }
+        }
+        std::hint::black_box(sum);
     }
 
     /// The point a `neighbourhood` entry names for `q`: itself, or the nearest of its list.
