@@ -618,13 +618,13 @@ impl IcpMap {
         max_distance: f64,
     ) -> Linearization {
         let stride = self.config.approximate_stride.max(1);
+        let entries = located(scan_points, stride, x, |q| lookup.own_entry(q));
         let mut out = self.linearize_points(
             scan_points,
             stride,
             x,
             max_distance,
-            |q| lookup.own_entry(q),
-            |_| {},
+            &entries,
             |entry, _| {
                 let [px, py, nx, ny] = *self.packed.get(entry as usize)?;
                 let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
@@ -648,31 +648,26 @@ impl IcpMap {
     ) -> Linearization {
         let target = |nearest: usize| (self.points[nearest], self.normals[nearest]);
         let mut out = match &self.lookup {
-            Some(lookup) => self.linearize_points(
-                scan_points,
-                1,
-                x,
-                max_distance,
-                |q| lookup.neighbourhood_entry(q),
-                |entries| lookup.touch(entries, &self.points),
-                |entry, q| lookup.resolve(entry, q, &self.points).map(target),
-            ),
-            None => self.linearize_points(
-                scan_points,
-                1,
-                x,
-                max_distance,
-                |_| 0,
-                |_| {},
-                |_, q| self.nearest_point(q).map(target),
-            ),
+            Some(lookup) => {
+                let entries = located(scan_points, 1, x, |q| lookup.neighbourhood_entry(q));
+                lookup.touch(&entries, &self.points);
+                self.linearize_points(scan_points, 1, x, max_distance, &entries, |entry, q| {
+                    lookup.resolve(entry, q, &self.points).map(target)
+                })
+            }
+            None => {
+                let entries = vec![0; scan_points.len()];
+                self.linearize_points(scan_points, 1, x, max_distance, &entries, |_, q| {
+                    self.nearest_point(q).map(target)
+                })
+            }
         };
         self.add_features(scan_features, similarity, x, &mut out);
         out
     }
 
     /// The dense terms of every `stride`-th scan point at pose `x`, each with the map point and
-    /// normal that `resolve` gives for its transformed position and the entry `locate` read there
+    /// normal that `resolve` gives for its transformed position and its entry from [`located`]
     /// (dropped beyond `max_distance`). All points are located first, then resolved: each pass's
     /// reads are independent of one another, so their cache misses overlap, where one pass would
     /// have each point's second read wait for its first.
@@ -682,25 +677,14 @@ impl IcpMap {
         stride: usize,
         x: &Vector3<f64>,
         max_distance: f64,
-        locate: impl Fn(&Point2<f64>) -> u32,
-        warm: impl Fn(&[u32]),
+        entries: &[u32],
         resolve: impl Fn(u32, &Point2<f64>) -> Option<(Point2<f64>, Option<Vector2<f64>>)>,
     ) -> Linearization {
         let c = &self.config;
-        let (sin, cos) = x.z.sin_cos();
-        let transformed = |p: &Point2<f64>| {
-            let rp = Vector2::new(cos * p.x - sin * p.y, sin * p.x + cos * p.y);
-            (rp, Point2::new(rp.x + x.x, rp.y + x.y))
-        };
-        let entries: Vec<u32> = scan_points
-            .iter()
-            .step_by(stride)
-            .map(|p| locate(&transformed(p).1))
-            .collect();
-        warm(&entries);
+        let transformed = transformer(x);
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
-        for (p, &entry) in scan_points.iter().step_by(stride).zip(&entries) {
+        for (p, &entry) in scan_points.iter().step_by(stride).zip(entries) {
             let (rp, q) = transformed(p);
             let Some((target, normal)) = resolve(entry, &q) else {
                 continue;
@@ -759,6 +743,31 @@ impl IcpMap {
             }
         }
     }
+}
+
+/// Scan points at pose `x`: the rotated point (the lever of the rotation terms) and the point in
+/// the map frame.
+fn transformer(x: &Vector3<f64>) -> impl Fn(&Point2<f64>) -> (Vector2<f64>, Point2<f64>) + '_ {
+    let (sin, cos) = x.z.sin_cos();
+    move |p| {
+        let rp = Vector2::new(cos * p.x - sin * p.y, sin * p.x + cos * p.y);
+        (rp, Point2::new(rp.x + x.x, rp.y + x.y))
+    }
+}
+
+/// The lookup entry that `locate` reads for every `stride`-th scan point at pose `x`.
+fn located(
+    scan_points: &[Point2<f64>],
+    stride: usize,
+    x: &Vector3<f64>,
+    locate: impl Fn(&Point2<f64>) -> u32,
+) -> Vec<u32> {
+    let transformed = transformer(x);
+    scan_points
+        .iter()
+        .step_by(stride)
+        .map(|p| locate(&transformed(p).1))
+        .collect()
 }
 
 /// Per scan feature, the map feature it last paired with and their 1/C: a refinement's iterations
