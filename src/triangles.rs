@@ -1069,6 +1069,7 @@ impl MapFeatures {
         // every cyclic rotation whose first side could be the shortest is looked up.
         let shortest = canon.sides_m[0];
         let mut windows: Vec<std::ops::Range<usize>> = Vec::new();
+        let mut passing: Vec<usize> = Vec::new();
         for rot in 0..3 {
             let sides = [0, 1, 2].map(|k| canon.sides_m[(k + rot) % 3]);
             if sides[0] > shortest + 2.0 * tol {
@@ -1114,54 +1115,58 @@ impl MapFeatures {
                     sum.wrapping_add(self.direction_codes[w.start][0])
                 });
             std::hint::black_box(touched);
+            // The triangles whose direction codes pass, then their records touched, then the
+            // visits: the records' misses overlap instead of each waiting behind its code (the
+            // same hypotheses; 0.97x the stage on the ACES case's queries against refinement,
+            // 0.98x on Intel, six alternating runs, 2026-12-18, late).
+            passing.clear();
             for window in windows.iter() {
-                let (from, to) = (window.start, window.end);
-                for (tri, code) in self.triangles[from..to]
-                    .iter()
-                    .zip(&self.direction_codes[from..to])
-                {
-                    stats.lookups += 1;
-                    if !(DirectionCodes::within(code[0], codes[0])
-                        && DirectionCodes::within(code[1], codes[1]))
-                    {
-                        continue;
-                    }
-                    if (0..3).any(|k| (tri.sides_m[k] as f64 - sides[k]).abs() > tol) {
-                        continue;
-                    }
-                    // Directions in the triangle's own frame: invariant, and a cheap veto.
-                    if (0..3).any(|k| {
-                        angle_distance(relative[k], tri.relative_rad[k] as f64)
-                            > c.direction_tolerance_rad
-                    }) {
-                        continue;
-                    }
-                    let scan_ids = order.map(|k| ids[k]);
-                    let map_ids = tri.vertices.map(|v| v as usize);
-                    let source = rotated.points;
-                    let target = map_ids.map(|m| self.keypoints[m].position_m);
-                    let Some(map_from_laser) = fit_rigid_weighted(&source, &target, &[1.0; 3])
-                    else {
-                        continue;
-                    };
-                    if !headings.allows(map_from_laser.rotation.angle()) {
-                        stats.turned_away += 1;
-                        continue;
-                    }
-                    stats.candidates += 1;
-                    // Sec. 3.3: the triangle's score is the histogram intersection of its three
-                    // descriptor pairs (mean, so triangles and pairs share one scale).
-                    let score = (0..3)
-                        .map(|k| similarity.get(scan_ids[k], map_ids[k]))
-                        .sum::<f64>()
-                        / 3.0;
-                    proposals.push(Proposal {
-                        map_from_laser,
-                        score,
-                        source: HypothesisSource::Triangle,
-                        correspondences: [0, 1, 2].map(|k| (scan_ids[k], map_ids[k])),
-                    });
+                stats.lookups += window.len();
+                passing.extend(window.clone().filter(|&i| {
+                    let code = &self.direction_codes[i];
+                    DirectionCodes::within(code[0], codes[0])
+                        && DirectionCodes::within(code[1], codes[1])
+                }));
+            }
+            let touched = passing
+                .iter()
+                .fold(0.0f32, |sum, &i| sum + self.triangles[i].sides_m[0]);
+            std::hint::black_box(touched);
+            for tri in passing.iter().map(|&i| &self.triangles[i]) {
+                if (0..3).any(|k| (tri.sides_m[k] as f64 - sides[k]).abs() > tol) {
+                    continue;
                 }
+                // Directions in the triangle's own frame: invariant, and a cheap veto.
+                if (0..3).any(|k| {
+                    angle_distance(relative[k], tri.relative_rad[k] as f64)
+                        > c.direction_tolerance_rad
+                }) {
+                    continue;
+                }
+                let scan_ids = order.map(|k| ids[k]);
+                let map_ids = tri.vertices.map(|v| v as usize);
+                let source = rotated.points;
+                let target = map_ids.map(|m| self.keypoints[m].position_m);
+                let Some(map_from_laser) = fit_rigid_weighted(&source, &target, &[1.0; 3]) else {
+                    continue;
+                };
+                if !headings.allows(map_from_laser.rotation.angle()) {
+                    stats.turned_away += 1;
+                    continue;
+                }
+                stats.candidates += 1;
+                // Sec. 3.3: the triangle's score is the histogram intersection of its three
+                // descriptor pairs (mean, so triangles and pairs share one scale).
+                let score = (0..3)
+                    .map(|k| similarity.get(scan_ids[k], map_ids[k]))
+                    .sum::<f64>()
+                    / 3.0;
+                proposals.push(Proposal {
+                    map_from_laser,
+                    score,
+                    source: HypothesisSource::Triangle,
+                    correspondences: [0, 1, 2].map(|k| (scan_ids[k], map_ids[k])),
+                });
             }
         }
     }
