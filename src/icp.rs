@@ -619,18 +619,12 @@ impl IcpMap {
     ) -> Linearization {
         let stride = self.config.approximate_stride.max(1);
         let entries = located(scan_points, stride, x, |q| lookup.own_entry(q));
-        let mut out = self.linearize_points(
-            scan_points,
-            stride,
-            x,
-            max_distance,
-            &entries,
-            |entry, _| {
+        let mut out =
+            self.linearize_points(scan_points, stride, x, max_distance, entries, |entry, _| {
                 let [px, py, nx, ny] = *self.packed.get(entry as usize)?;
                 let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
                 Some((Point2::new(px as f64, py as f64), normal))
-            },
-        );
+            });
         if stride > 1 {
             out.scale_dense(stride);
         }
@@ -651,16 +645,19 @@ impl IcpMap {
             Some(lookup) => {
                 let entries = located(scan_points, 1, x, |q| lookup.neighbourhood_entry(q));
                 lookup.touch(&entries, &self.points);
-                self.linearize_points(scan_points, 1, x, max_distance, &entries, |entry, q| {
+                self.linearize_points(scan_points, 1, x, max_distance, entries, |entry, q| {
                     lookup.resolve(entry, q, &self.points).map(target)
                 })
             }
-            None => {
-                let entries = vec![0; scan_points.len()];
-                self.linearize_points(scan_points, 1, x, max_distance, &entries, |_, q| {
-                    self.nearest_point(q).map(target)
-                })
-            }
+            // No lookup grid (a map too large for it): the tree, which needs no entries.
+            None => self.linearize_points(
+                scan_points,
+                1,
+                x,
+                max_distance,
+                std::iter::repeat(0),
+                |_, q| self.nearest_point(q).map(target),
+            ),
         };
         self.add_features(scan_features, similarity, x, &mut out);
         out
@@ -677,14 +674,14 @@ impl IcpMap {
         stride: usize,
         x: &Vector3<f64>,
         max_distance: f64,
-        entries: &[u32],
+        entries: impl IntoIterator<Item = u32>,
         resolve: impl Fn(u32, &Point2<f64>) -> Option<(Point2<f64>, Option<Vector2<f64>>)>,
     ) -> Linearization {
         let c = &self.config;
         let transformed = transformer(x);
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
-        for (p, &entry) in scan_points.iter().step_by(stride).zip(entries) {
+        for (p, entry) in scan_points.iter().step_by(stride).zip(entries) {
             let (rp, q) = transformed(p);
             let Some((target, normal)) = resolve(entry, &q) else {
                 continue;
@@ -707,12 +704,10 @@ impl IcpMap {
         out: &mut Linearization,
     ) {
         let c = &self.config;
-        let (sin, cos) = x.z.sin_cos();
-        let transform =
-            |p: &Point2<f64>| Point2::new(cos * p.x - sin * p.y + x.x, sin * p.x + cos * p.y + x.y);
+        let transformed = transformer(x);
         if let (Some(grid), true) = (&self.feature_grid, c.feature_gain > 0.0) {
             for (k, f) in scan_features.iter().enumerate() {
-                let q = transform(&f.position);
+                let (_, q) = transformed(&f.position);
                 let Some((nearest, target)) = grid.nearest_within(&q) else {
                     continue;
                 };
@@ -1298,8 +1293,32 @@ mod tests {
         }
     }
 
-    /// The scan of [`walls`] seen from `truth`: every third wall point, with 1 cm of noise drawn
-    /// from `rng`, in the laser frame.
+    #[test]
+    fn without_a_lookup_grid_the_k_d_tree_aligns_as_well() {
+        let map_points = walls();
+        let grid = IcpMap::new(map_points.clone(), vec![], IcpConfig::default()).unwrap();
+        let tree_config = IcpConfig {
+            lookup_cell_m: 0.0,
+            ..IcpConfig::default()
+        };
+        let tree = IcpMap::new(map_points.clone(), vec![], tree_config).unwrap();
+        let truth = pose2(-2.0, 0.5, 2.4);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+        let scan = noisy_scan(&map_points, &truth, &mut rng);
+        for _ in 0..5 {
+            let start = perturbed(&truth, &mut rng);
+            let by_tree = tree.refine(&scan, &[], &start).unwrap();
+            let (dt, dr) = pose_error(&by_tree.map_from_laser, &truth);
+            assert!(dt < 0.02 && dr < 0.005, "from {start:?}: {dt} m {dr} rad");
+            let by_grid = grid.refine(&scan, &[], &start).unwrap();
+            let (dt, dr) = pose_error(&by_tree.map_from_laser, &by_grid.map_from_laser);
+            assert!(
+                dt < 2e-3 && dr < 1e-3,
+                "tree and grid apart: {dt} m {dr} rad"
+            );
+        }
+    }
+
     /// `truth` moved by up to 0.3 m along each axis and turned by up to 0.08 rad: an ICP start.
     fn perturbed(truth: &Pose2, rng: &mut impl Rng) -> Pose2 {
         pose2(
@@ -1309,6 +1328,8 @@ mod tests {
         )
     }
 
+    /// The scan of [`walls`] seen from `truth`: every third wall point, with 1 cm of noise drawn
+    /// from `rng`, in the laser frame.
     fn noisy_scan(
         map_points: &[Point2<f64>],
         truth: &Pose2,

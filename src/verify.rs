@@ -664,7 +664,6 @@ mod tests {
         grid
     }
 
-    /// Ray casts a 360-beam scan in `grid` from `map_from_laser` by marching.
     /// A pose in or around `room()`, at any heading: lasers inside, in walls and outside.
     fn random_pose_around_the_room(rng: &mut impl Rng) -> Pose2 {
         pose2(
@@ -674,6 +673,7 @@ mod tests {
         )
     }
 
+    /// Ray casts a 360-beam scan in `grid` from `map_from_laser` by marching.
     fn simulate(grid: &OccupancyGrid, map_from_laser: &Pose2) -> Scan {
         let n = 360;
         let inc = 2.0 * std::f64::consts::PI / n as f64;
