@@ -44,7 +44,6 @@ use crate::scan::Scan;
 use nalgebra::{Point2, UnitComplex, Vector2};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::hash_map::Entry;
 use std::collections::HashMap;
 use std::f64::consts::PI;
 use std::hash::{BuildHasherDefault, Hasher};
@@ -629,6 +628,9 @@ pub struct MapFeatures {
     /// the cases' queries; hypotheses 0.88x (ACES) and 0.97x (Intel) over three alternating runs,
     /// 2026-12-18.
     histograms32: Vec<[f32; DESCRIPTOR_LEN]>,
+    /// The keypoints' positions, beside them: a match's fit reads these 16 bytes (the whole array
+    /// stays in cache) instead of a line of each 300-byte keypoint.
+    positions: Vec<Point2<f64>>,
     stats: MapFeatureStats,
 }
 
@@ -829,8 +831,10 @@ impl MapFeatures {
             .iter()
             .map(|k| k.histograms.map(|v| v as f32))
             .collect();
+        let positions: Vec<Point2<f64>> = keypoints.iter().map(|k| k.position_m).collect();
         let memory_bytes = keypoints.capacity() * std::mem::size_of::<MapKeypoint>()
             + histograms32.capacity() * std::mem::size_of::<[f32; DESCRIPTOR_LEN]>()
+            + positions.capacity() * std::mem::size_of::<Point2<f64>>()
             + triangles.capacity() * std::mem::size_of::<MapTriangle>()
             + pairs.pairs.capacity() * std::mem::size_of::<MapPair>()
             + pairs.starts.capacity() * std::mem::size_of::<u32>()
@@ -853,6 +857,7 @@ impl MapFeatures {
             runs,
             pairs,
             histograms32,
+            positions,
             stats,
         }
     }
@@ -950,7 +955,7 @@ impl MapFeatures {
         let in_range = |d: f64| (c.min_side_m..=c.max_side_m).contains(&d);
         let tol = c.side_tolerance_m;
         let dtol = c.direction_tolerance_rad;
-        let mut proposals: Vec<Proposal> = Vec::new();
+        let mut proposals = Proposals::new(c.min_founding_score);
         let mut similarity = SimilarityMemo::new(scan_descriptors, &used, &self.histograms32);
 
         if c.use_triangles {
@@ -1024,10 +1029,7 @@ impl MapFeatures {
                             // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
                             let Some(map_from_laser) = fit_rigid_pair(
                                 &[point(s), point(t)],
-                                &[
-                                    self.keypoints[m[0]].position_m,
-                                    self.keypoints[m[1]].position_m,
-                                ],
+                                &[self.positions[m[0]], self.positions[m[1]]],
                             ) else {
                                 return;
                             };
@@ -1059,7 +1061,7 @@ impl MapFeatures {
         canon: &Canonical,
         headings: &HeadingMask,
         similarity: &mut SimilarityMemo,
-        proposals: &mut Vec<Proposal>,
+        proposals: &mut Proposals,
         stats: &mut HypothesisStats,
     ) {
         let c = &self.config;
@@ -1146,7 +1148,7 @@ impl MapFeatures {
                 let scan_ids = order.map(|k| ids[k]);
                 let map_ids = tri.vertices.map(|v| v as usize);
                 let source = rotated.points;
-                let target = map_ids.map(|m| self.keypoints[m].position_m);
+                let target = map_ids.map(|m| self.positions[m]);
                 let Some(map_from_laser) = fit_rigid_weighted(&source, &target, &[1.0; 3]) else {
                     continue;
                 };
@@ -1331,6 +1333,46 @@ impl<'a> SimilarityMemo<'a> {
     }
 }
 
+/// A scan's proposals, split as they come by `min_founding_score`: the founders, sorted and
+/// clustered first, and the joiners, which found no cluster and keep only their pose and score (a
+/// third of a proposal's bytes), in the order they were proposed. A score that compares with
+/// neither (NaN) is neither.
+struct Proposals {
+    founding: f64,
+    founders: Vec<Proposal>,
+    joiners: Vec<Joiner>,
+}
+
+impl Proposals {
+    fn new(founding: f64) -> Self {
+        Self {
+            founding,
+            founders: Vec::new(),
+            joiners: Vec::new(),
+        }
+    }
+
+    fn push(&mut self, p: Proposal) {
+        if p.score >= self.founding {
+            self.founders.push(p);
+        } else if p.score < self.founding {
+            self.joiners.push(Joiner {
+                translation: p.map_from_laser.translation.vector,
+                rotation: p.map_from_laser.rotation,
+                score: p.score,
+            });
+        }
+    }
+}
+
+/// A proposal below `min_founding_score`: it only adds its vote and score to a cluster.
+#[derive(Debug, Clone, Copy)]
+struct Joiner {
+    translation: Vector2<f64>,
+    rotation: UnitComplex<f64>,
+    score: f64,
+}
+
 /// One matched triangle or pair before clustering.
 #[derive(Debug, Clone, Copy)]
 struct Proposal {
@@ -1403,6 +1445,126 @@ impl NearCells {
     }
 }
 
+/// The first and last cluster of each clustering cell (chained through `Tally::next`): dense over
+/// the [`NearCells`] box when it has at most `DENSE_CELLS` cells, a hash map of the occupied cells
+/// otherwise: a look-up's nine cells are three runs of adjacent words instead of nine hash probes.
+/// With [`Proposals`] (2026-12-24, the same hypotheses and answers): the clustering about 0.8x on
+/// the ACES case's queries, the hypothesis stage 0.91x there and 0.94x on Intel against the
+/// unchanged refinement (four alternating runs).
+enum ClusterCells {
+    Dense {
+        min: (i64, i64),
+        width: i64,
+        height: i64,
+        chains: Vec<(u32, u32)>,
+    },
+    Sparse(HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>>),
+}
+
+impl ClusterCells {
+    /// Dense when the box has at most this many cells (2 MB of chains).
+    const DENSE_CELLS: i64 = 1 << 18;
+    const EMPTY: (u32, u32) = (u32::MAX, u32::MAX);
+
+    fn over(near: &NearCells, founders: usize) -> Self {
+        match near.width.checked_mul(near.height) {
+            Some(n) if n <= Self::DENSE_CELLS => Self::Dense {
+                min: near.min,
+                width: near.width,
+                height: near.height,
+                chains: vec![Self::EMPTY; n as usize],
+            },
+            _ => Self::Sparse(HashMap::with_capacity_and_hasher(
+                founders,
+                Default::default(),
+            )),
+        }
+    }
+
+    fn slot(min: (i64, i64), width: i64, height: i64, (x, y): (i64, i64)) -> Option<usize> {
+        let (x, y) = (x.checked_sub(min.0)?, y.checked_sub(min.1)?);
+        ((0..width).contains(&x) && (0..height).contains(&y)).then(|| (y * width + x) as usize)
+    }
+
+    /// The (first, last) clusters of a cell, `None` when it has none.
+    fn get(&self, cell: (i64, i64)) -> Option<(u32, u32)> {
+        match self {
+            Self::Dense {
+                min,
+                width,
+                height,
+                chains,
+            } => Self::slot(*min, *width, *height, cell)
+                .map(|i| chains[i])
+                .filter(|&c| c != Self::EMPTY),
+            Self::Sparse(map) => map.get(&cell).copied(),
+        }
+    }
+
+    /// Calls `visit` with the first cluster of each non-empty cell of the 3 x 3 around `cell`, in
+    /// the order `dx` then `dy` from -1 to 1, until it returns true.
+    fn for_each_around(&self, (kx, ky): (i64, i64), mut visit: impl FnMut(u32) -> bool) {
+        if let Self::Dense {
+            min,
+            width,
+            height,
+            chains,
+        } = self
+        {
+            // Inside the box with its ring: the nine slots without a bounds check each.
+            let (x, y) = (kx.wrapping_sub(min.0), ky.wrapping_sub(min.1));
+            if x >= 1 && y >= 1 && x < width - 1 && y < height - 1 {
+                let centre = (y * width + x) as usize;
+                let w = *width as usize;
+                for dx in [centre - 1, centre, centre + 1] {
+                    for i in [dx - w, dx, dx + w] {
+                        let (head, _) = chains[i];
+                        if head != u32::MAX && visit(head) {
+                            return;
+                        }
+                    }
+                }
+                return;
+            }
+        }
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                if let Some((head, _)) = self.get((kx + dx, ky + dy)) {
+                    if visit(head) {
+                        return;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Makes cluster `new` the last of `cell` (a founder's cell, inside the box); returns the
+    /// cluster that was last before, whose `next` becomes `new`.
+    fn append(&mut self, cell: (i64, i64), new: u32) -> Option<u32> {
+        let chain = match self {
+            Self::Dense {
+                min,
+                width,
+                height,
+                chains,
+            } => {
+                let i = Self::slot(*min, *width, *height, cell)
+                    .expect("founders' cells lie inside the box");
+                &mut chains[i]
+            }
+            Self::Sparse(map) => map.entry(cell).or_insert(Self::EMPTY),
+        };
+        if *chain == Self::EMPTY {
+            *chain = (new, new);
+            None
+        } else {
+            let last = chain.1;
+            chain.1 = new;
+            Some(last)
+        }
+    }
+}
+
 /// Greedy clustering: best proposals first, each joins the first earlier cluster within the tolerances
 /// (or founds one, if it scores at least `min_founding_score`). Returns the best `max` clusters,
 /// ranked, and how many there were.
@@ -1412,7 +1574,7 @@ impl NearCells {
 /// mostly in memory reads of proposals, cells and clusters; with founders from 0.6 up, 0.45x that. A dense array of cells over the proposals' extent instead of the hash map,
 /// with the loop reading the proposals in sorted order instead of gathering them first, gave the
 /// same hypotheses at 1.0-1.05x the hypothesis time over three alternating runs.
-fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hypothesis>, usize) {
+fn cluster(proposals: Proposals, c: &TriangleConfig, max: usize) -> (Vec<Hypothesis>, usize) {
     // Order: score descending, then translation x, y and the correspondences. The key orders distinct
     // proposals totally (equal keys mean equal correspondences, hence the same fit), so an unstable
     // sort gives the stable sort's order. The sort moves 32-byte keys (`f64::total_cmp`'s integer
@@ -1423,11 +1585,14 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
     };
     // Proposals below `min_founding_score` join clusters but found none: they are left out of the
     // sort and assigned after the founders, in the order they were proposed.
-    let founding = c.min_founding_score;
+    let Proposals {
+        founders: proposals,
+        joiners,
+        ..
+    } = proposals;
     let mut keys: Vec<(i64, i64, i64, u32)> = proposals
         .iter()
         .enumerate()
-        .filter(|(_, p)| p.score >= founding)
         .map(|(i, p)| {
             let t = p.map_from_laser.translation.vector;
             (
@@ -1459,11 +1624,6 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
         next: u32,
     }
     const NONE: u32 = u32::MAX;
-    // Every proposal looks up nine cells (5-12k per scan), and most founders start a cluster of
-    // their own: a multiplicative hash of the cell, not SipHash, and each cell's clusters chained
-    // through the tallies (first, last) instead of a vector per cell.
-    let mut grid: HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>> =
-        HashMap::with_capacity_and_hasher(founders.len(), Default::default());
     let mut tallies: Vec<Tally> = Vec::with_capacity(founders.len());
     let max_distance_sq = c.cluster_distance_m * c.cluster_distance_m;
     // Headings within the tolerance have a rotation between them whose cosine is at least the
@@ -1474,51 +1634,49 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
     };
     // The first cluster within the tolerances, in the order of the 3 x 3 cells around `(kx, ky)`
     // and, within a cell, of creation.
-    let find = |grid: &HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>>,
+    let find = |grid: &ClusterCells,
                 tallies: &[Tally],
-                (kx, ky): (i64, i64),
-                p: &Proposal| {
-        let t = p.map_from_laser.translation.vector;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                let Some(&(head, _)) = grid.get(&(kx + dx, ky + dy)) else {
-                    continue;
-                };
-                let mut h = head;
-                while h != NONE {
-                    let q = &tallies[h as usize];
-                    if (q.translation - t).norm_squared() <= max_distance_sq
-                        && same_heading(&q.rotation, &p.map_from_laser.rotation)
-                    {
-                        return Some(h as usize);
-                    }
-                    h = q.next;
+                cell: (i64, i64),
+                t: &Vector2<f64>,
+                rotation: &UnitComplex<f64>| {
+        let mut found = None;
+        grid.for_each_around(cell, |head| {
+            let mut h = head;
+            while h != NONE {
+                let q = &tallies[h as usize];
+                if (q.translation - t).norm_squared() <= max_distance_sq
+                    && same_heading(&q.rotation, rotation)
+                {
+                    found = Some(h as usize);
+                    return true;
                 }
+                h = q.next;
             }
-        }
-        None
+            false
+        });
+        found
     };
     let founder_cells: Vec<(i64, i64)> = founders
         .iter()
         .map(|p| key(&p.map_from_laser.translation.vector))
         .collect();
     let mut near = NearCells::around(&founder_cells);
+    // Every founder looks up nine cells, and most start a cluster of their own; each cell's clusters
+    // are chained through the tallies (first, last).
+    let mut grid = ClusterCells::over(&near, founders.len());
     for (i, (p, &cell)) in founders.iter().zip(&founder_cells).enumerate() {
-        if let Some(h) = find(&grid, &tallies, cell, p) {
+        let (t, r) = (
+            p.map_from_laser.translation.vector,
+            p.map_from_laser.rotation,
+        );
+        if let Some(h) = find(&grid, &tallies, cell, &t, &r) {
             tallies[h].votes += 1;
             tallies[h].support += p.score;
             continue;
         }
         let new = tallies.len() as u32;
-        match grid.entry(cell) {
-            Entry::Occupied(mut chain) => {
-                let last = chain.get().1;
-                tallies[last as usize].next = new;
-                chain.get_mut().1 = new;
-            }
-            Entry::Vacant(slot) => {
-                slot.insert((new, new));
-            }
+        if let Some(last) = grid.append(cell, new) {
+            tallies[last as usize].next = new;
         }
         near.mark(cell);
         tallies.push(Tally {
@@ -1533,12 +1691,12 @@ fn cluster(proposals: Vec<Proposal>, c: &TriangleConfig, max: usize) -> (Vec<Hyp
     // The others, in the order they were proposed, join a cluster or nothing. Most join nothing
     // (93-95 % on the cases' and logs' queries, 2026-12-18): a cell near no cluster skips the
     // search.
-    for p in proposals.iter().filter(|p| p.score < founding) {
-        let cell = key(&p.map_from_laser.translation.vector);
+    for p in &joiners {
+        let cell = key(&p.translation);
         if !near.contains(cell) {
             continue;
         }
-        if let Some(h) = find(&grid, &tallies, cell, p) {
+        if let Some(h) = find(&grid, &tallies, cell, &p.translation, &p.rotation) {
             tallies[h].votes += 1;
             tallies[h].support += p.score;
         }
@@ -1998,6 +2156,56 @@ mod tests {
         // Founders kilometres apart: no bits, every cell may hold a cluster.
         let far = NearCells::around(&[(0, 0), (1 << 20, 1 << 20)]);
         assert!(far.contains((5, -7)) && far.contains((i64::MIN, i64::MAX)));
+    }
+
+    #[test]
+    fn dense_cluster_cells_chain_and_visit_as_the_hash_map_does() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..100 {
+            let cells: Vec<(i64, i64)> = (0..rng.random_range(1..40))
+                .map(|_| (rng.random_range(-12..12), rng.random_range(-12..12)))
+                .collect();
+            let near = NearCells::around(&cells);
+            let mut dense = ClusterCells::over(&near, cells.len());
+            assert!(matches!(dense, ClusterCells::Dense { .. }));
+            let mut sparse = ClusterCells::Sparse(HashMap::default());
+            // Clusters founded in these cells, in this order: both report the same previous last.
+            for (new, &cell) in cells.iter().enumerate() {
+                assert_eq!(
+                    dense.append(cell, new as u32),
+                    sparse.append(cell, new as u32)
+                );
+            }
+            let visits = |grid: &ClusterCells, cell, stop_at: Option<u32>| {
+                let mut seen = Vec::new();
+                grid.for_each_around(cell, |head| {
+                    seen.push(head);
+                    Some(head) == stop_at
+                });
+                seen
+            };
+            // Inside the box, on its ring and beyond it, with and without an early stop.
+            for x in -16..16 {
+                for y in -16..16 {
+                    assert_eq!(dense.get((x, y)), sparse.get((x, y)), "{x} {y}");
+                    let all = visits(&sparse, (x, y), None);
+                    assert_eq!(visits(&dense, (x, y), None), all, "{x} {y}");
+                    if let Some(&middle) = all.get(all.len() / 2) {
+                        assert_eq!(
+                            visits(&dense, (x, y), Some(middle)),
+                            visits(&sparse, (x, y), Some(middle))
+                        );
+                    }
+                }
+            }
+        }
+        // A box too large to hold densely.
+        let far = NearCells::around(&[(0, 0), (1 << 12, 1 << 12)]);
+        assert!(matches!(
+            ClusterCells::over(&far, 2),
+            ClusterCells::Sparse(_)
+        ));
     }
 
     #[test]
