@@ -132,6 +132,33 @@ pub struct LayeringConfig {
     pub abandon_after_iterations: usize,
     /// See `abandon_after_iterations`. Default 0.5.
     pub abandon_below_best: f64,
+    /// The fast path refines its first this many poses (in `refinement_order`) as above; the others
+    /// are probes: after `probe_iterations` ICP iterations, a probe whose score bound is under the
+    /// best bound so far less `probe_below_best` stops there and stays a candidate at that pose and
+    /// bound, like an abandoned refinement. The probes are there for the runner-ups they may turn
+    /// into (a 180-degree twin, a repeated room); most of them are not close, and two iterations
+    /// tell. Default 2 (with 2 iterations and a band of 0.2); `usize::MAX` refines every pose to
+    /// the end.
+    ///
+    /// Measured 2026-12-24 against no probes (one thread for times; right / wrong %):
+    /// - the fast path's median 0.82-0.89x on the cases' and the ACES and CSAIL logs' queries
+    ///   (every 2nd, 295, each query run with both settings in turn);
+    /// - every 2nd localizable query of the five logs and the cases (1423): `auto` 85.2 / 1.5
+    ///   against 84.8 / 1.5, `cif` 77.7 / 3.9 against 77.4 / 3.4; the report's 422: `auto` 87.0 /
+    ///   0.5 against 86.7 / 0.7, `cif` 79.9 / 3.3 against 79.9 / 2.6; the whole cases `auto` 282 / 2
+    ///   (Intel) and 87 / 0 (ACES) against 281 / 2 and 87 / 0.
+    /// - on the 1423: after 4 (3) poses, 4 (3) iterations and a band of 0.3 (0.25), `auto` 84.9 /
+    ///   1.5 (85.0 / 1.4); after the first pose, 2 (1) iterations and 0.2, 85.1 / 1.7 (85.2 / 1.8);
+    ///   2 iterations and 0.15, 85.2 / 1.7.
+    /// - refining fewer poses instead (4 by support and 1 promoted, no probes): the fast path's
+    ///   median about 0.75x, but `auto` 85.7 / 1.9 on the 1423 (the Infinite Corridor 70.2 / 5.7
+    ///   against 69.5 / 0.7: repeated corridor sections 9 and 37 m apart, answered by the fast path
+    ///   alone with no runner-up); the 5 best by the coarse share alone, 85.7 / 2.0.
+    pub full_refinements: usize,
+    /// See `full_refinements`. Default 2.
+    pub probe_iterations: usize,
+    /// See `full_refinements`. Default 0.2.
+    pub probe_below_best: f64,
     /// Scans with fewer valid beams are `not_found` at once.
     pub min_valid_beams: usize,
     /// The fallback's initial bound is the fast path's best pose (by the strict score) scored by
@@ -198,6 +225,9 @@ impl Default for LayeringConfig {
         Self {
             abandon_after_iterations: 8,
             abandon_below_best: 0.5,
+            full_refinements: 2,
+            probe_iterations: 2,
+            probe_below_best: 0.2,
             max_cif_hypotheses: 10,
             promoted_cif_hypotheses: 2,
             prerank_hit_distance_m: 0.3,
@@ -272,6 +302,13 @@ impl LayeringConfig {
         if !(band.is_finite() && band >= 0.0) {
             return Err(ConfigError {
                 field: "abandon_below_best",
+                message: format!("must be 0 or more, got {band}"),
+            });
+        }
+        let band = self.probe_below_best;
+        if !(band.is_finite() && band >= 0.0) {
+            return Err(ConfigError {
+                field: "probe_below_best",
                 message: format!("must be 0 or more, got {band}"),
             });
         }
@@ -746,10 +783,15 @@ impl MapIndex {
             .iter()
             .map(|c| c.score.score)
             .fold(f64::NEG_INFINITY, f64::max);
-        for pose in poses {
+        for (position, pose) in poses.enumerate() {
+            let probe = method == PathName::Cif && position >= l.full_refinements;
             let keep_going = |iterations: usize, pose: &Pose2| {
-                iterations != l.abandon_after_iterations
-                    || self.verifier.score_bounds(scan, pose).0 >= best_bound - l.abandon_below_best
+                let (after, band) = if probe && iterations == l.probe_iterations {
+                    (l.probe_iterations, l.probe_below_best)
+                } else {
+                    (l.abandon_after_iterations, l.abandon_below_best)
+                };
+                iterations != after || self.verifier.score_bounds(scan, pose).0 >= best_bound - band
             };
             let Some(refined) = self
                 .icp
@@ -1122,6 +1164,13 @@ mod tests {
             ),
             (
                 LayeringConfig {
+                    probe_below_best: -0.1,
+                    ..LayeringConfig::default()
+                },
+                "probe_below_best",
+            ),
+            (
+                LayeringConfig {
                     abandon_below_best: f64::NAN,
                     ..LayeringConfig::default()
                 },
@@ -1165,6 +1214,59 @@ mod tests {
             method,
             alignment: None,
         }
+    }
+
+    #[test]
+    fn probes_stop_after_their_iterations_only_well_below_the_best() {
+        let grid = room();
+        let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+        // A full-circle scan from (2, 1.5): its 180-degree twin fits as well as the truth.
+        let scan = crate::triangles::virtual_scan(
+            &grid,
+            index.verifier.distances(),
+            &Point2::new(2.0, 1.5),
+            &TriangleConfig::default(),
+        );
+        let inputs = index.scan_inputs(&scan, true);
+        let poses = [
+            pose2(2.05, 1.45, 0.03),
+            // Turned a quarter: the rectangle's walls do not fit.
+            pose2(3.0, 2.0, std::f64::consts::FRAC_PI_2 + 0.1),
+            pose2(3.95, 2.55, std::f64::consts::PI - 0.03),
+        ];
+        let refine = |layering: &LayeringConfig| {
+            let mut index_with = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+            index_with.layering = layering.clone();
+            let mut out = Vec::new();
+            index_with.refine_and_verify(
+                &scan,
+                &inputs.points,
+                &inputs.features,
+                poses.into_iter(),
+                PathName::Cif,
+                &mut out,
+            );
+            out.iter()
+                .map(|c| c.alignment.as_ref().unwrap().iterations)
+                .collect::<Vec<_>>()
+        };
+        let probing = LayeringConfig::default();
+        assert_eq!(probing.full_refinements, 2);
+        let one_full = LayeringConfig {
+            full_refinements: 1,
+            ..probing.clone()
+        };
+        let all_full = LayeringConfig {
+            full_refinements: usize::MAX,
+            ..probing.clone()
+        };
+        let (probed, full) = (refine(&one_full), refine(&all_full));
+        assert_eq!(probed.len(), 3, "{probed:?}");
+        // The quarter turn stops after the probe's iterations; the twin, as good as the best, does not.
+        assert_eq!(probed[1], one_full.probe_iterations, "{probed:?}");
+        assert!(full[1] > one_full.probe_iterations, "{full:?}");
+        assert!(probed[2] > one_full.probe_iterations, "{probed:?}");
+        assert_eq!((probed[0], probed[2]), (full[0], full[2]));
     }
 
     #[test]

@@ -1293,8 +1293,10 @@ struct SimilarityMemo<'a> {
     /// Block of each map keypoint in `values`, `u32::MAX` until the keypoint is first matched: only
     /// the keypoints a scan touches (a few thousand) get memory, which keeps it in cache on large maps.
     block_of: Vec<u32>,
-    /// `columns` intersections per touched map keypoint, NaN until computed.
-    values: Vec<f64>,
+    /// `columns` intersections per touched map keypoint, NaN until computed. Single precision
+    /// loses nothing: an intersection is a single-precision sum divided by 4 (and half the bytes
+    /// keep more of the memo in cache).
+    values: Vec<f32>,
 }
 
 impl<'a> SimilarityMemo<'a> {
@@ -1322,14 +1324,16 @@ impl<'a> SimilarityMemo<'a> {
         if self.block_of[m] == u32::MAX {
             self.block_of[m] = (self.values.len() / self.columns) as u32;
             self.values
-                .resize(self.values.len() + self.columns, f64::NAN);
+                .resize(self.values.len() + self.columns, f32::NAN);
         }
         let i = self.block_of[m] as usize * self.columns + self.column_of[s] as usize;
         let slot = &mut self.values[i];
         if slot.is_nan() {
-            *slot = histogram_intersection_f32(&self.scan32[s], &self.map[m]);
+            let value = histogram_intersection_f32(&self.scan32[s], &self.map[m]);
+            debug_assert!(value.is_nan() || f64::from(value as f32) == value);
+            *slot = value as f32;
         }
-        *slot
+        f64::from(*slot)
     }
 }
 
