@@ -142,11 +142,19 @@ pub struct LayeringConfig {
     ///
     /// Measured 2026-12-24 against no probes (one thread for times; right / wrong %):
     /// - the fast path's median 0.82-0.89x on the cases' and the ACES and CSAIL logs' queries
-    ///   (every 2nd, 295, each query run with both settings in turn);
+    ///   (every 2nd, 295, each query run with both settings in turn; 0.85x pooled, twice);
     /// - every 2nd localizable query of the five logs and the cases (1423): `auto` 85.2 / 1.5
     ///   against 84.8 / 1.5, `cif` 77.7 / 3.9 against 77.4 / 3.4; the report's 422: `auto` 87.0 /
     ///   0.5 against 86.7 / 0.7, `cif` 79.9 / 3.3 against 79.9 / 2.6; the whole cases `auto` 282 / 2
     ///   (Intel) and 87 / 0 (ACES) against 281 / 2 and 87 / 0.
+    /// - every 5th (567): `auto` 85.5 / 1.8 against 85.9 / 1.4, `cif` 78.5 / 4.2 against 79.0 /
+    ///   3.4. Its 4 changed outcomes all went the wrong way: freiburg-079 400 and 2285 from
+    ///   ambiguous to wrong (a runner-up left as a probe would have come within the decision's
+    ///   margin; 400 is the twin of `max_cif_hypotheses`'s notes), and ACES 30 and freiburg-079 2205
+    ///   from right to not_found. On the 1423, 3 abstentions turned wrong (freiburg-079 400 and
+    ///   1306, both twins at the margin) and one wrong answer (1308) became an abstention. Over
+    ///   every sample together the probes answer more right and about as many wrong; a band of 0.3
+    ///   after 4 iterations (85.7 / 1.4 on every 5th) gives 0.92x instead of 0.85x.
     /// - on the 1423: after 4 (3) poses, 4 (3) iterations and a band of 0.3 (0.25), `auto` 84.9 /
     ///   1.5 (85.0 / 1.4); after the first pose, 2 (1) iterations and 0.2, 85.1 / 1.7 (85.2 / 1.8);
     ///   2 iterations and 0.15, 85.2 / 1.7.
