@@ -1224,17 +1224,23 @@ mod tests {
         }
     }
 
-    #[test]
-    fn probes_stop_after_their_iterations_only_well_below_the_best() {
+    /// The room, its index and a full-circle scan of it from (2, 1.5): the scan's 180-degree twin
+    /// fits as well as the truth, which makes near-ties.
+    fn room_index_and_scan() -> (OccupancyGrid, MapIndex, Scan) {
         let grid = room();
         let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
-        // A full-circle scan from (2, 1.5): its 180-degree twin fits as well as the truth.
         let scan = crate::triangles::virtual_scan(
             &grid,
             index.verifier.distances(),
             &Point2::new(2.0, 1.5),
             &TriangleConfig::default(),
         );
+        (grid, index, scan)
+    }
+
+    #[test]
+    fn probes_stop_after_their_iterations_only_well_below_the_best() {
+        let (grid, index, scan) = room_index_and_scan();
         let inputs = index.scan_inputs(&scan, true);
         let poses = [
             pose2(2.05, 1.45, 0.03),
@@ -1280,15 +1286,7 @@ mod tests {
     #[test]
     fn lazy_verification_decides_as_full_verification() {
         use rand::{Rng, SeedableRng};
-        let grid = room();
-        let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
-        // A full-circle scan of the empty room: its 180-degree twin makes near-ties.
-        let scan = crate::triangles::virtual_scan(
-            &grid,
-            index.verifier.distances(),
-            &Point2::new(2.0, 1.5),
-            &TriangleConfig::default(),
-        );
+        let (_, index, scan) = room_index_and_scan();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let mut left_unsettled = 0;
         for round in 0..40 {
