@@ -793,13 +793,18 @@ impl MapIndex {
             .fold(f64::NEG_INFINITY, f64::max);
         for (position, pose) in poses.enumerate() {
             let probe = method == PathName::Cif && position >= l.full_refinements;
-            let keep_going = |iterations: usize, pose: &Pose2| {
-                let (after, band) = if probe && iterations == l.probe_iterations {
-                    (l.probe_iterations, l.probe_below_best)
+            // The band a refinement is held to after this many iterations, if any.
+            let band = |iterations: usize| {
+                if probe && iterations == l.probe_iterations {
+                    Some(l.probe_below_best)
                 } else {
-                    (l.abandon_after_iterations, l.abandon_below_best)
-                };
-                iterations != after || self.verifier.score_bounds(scan, pose).0 >= best_bound - band
+                    (iterations == l.abandon_after_iterations).then_some(l.abandon_below_best)
+                }
+            };
+            let keep_going = |iterations: usize, pose: &Pose2| {
+                band(iterations).is_none_or(|band| {
+                    self.verifier.score_bounds(scan, pose).0 >= best_bound - band
+                })
             };
             let Some(refined) = self
                 .icp
