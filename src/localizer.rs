@@ -141,8 +141,9 @@ pub struct LayeringConfig {
     /// the end.
     ///
     /// Measured 2026-12-24 against no probes (one thread for times; right / wrong %):
-    /// - the fast path's median 0.82-0.89x on the cases' and the ACES and CSAIL logs' queries
-    ///   (every 2nd, 295, each query run with both settings in turn; 0.85x pooled, twice);
+    /// - the fast path's median on the cases' and the ACES and CSAIL logs' queries (every 2nd,
+    ///   295, each query run with both settings in turn): over two runs 0.82-0.92x per building,
+    ///   0.86x and 0.85x pooled;
     /// - every 2nd localizable query of the five logs and the cases (1423): `auto` 85.2 / 1.5
     ///   against 84.8 / 1.5, `cif` 77.7 / 3.9 against 77.4 / 3.4; the report's 422: `auto` 87.0 /
     ///   0.5 against 86.7 / 0.7, `cif` 79.9 / 3.3 against 79.9 / 2.6; the whole cases `auto` 282 / 2
@@ -1245,7 +1246,7 @@ mod tests {
 
     #[test]
     fn probes_stop_after_their_iterations_only_well_below_the_best() {
-        let (grid, index, scan) = room_index_and_scan();
+        let (_, mut index, scan) = room_index_and_scan();
         let inputs = index.scan_inputs(&scan, true);
         let poses = [
             pose2(2.05, 1.45, 0.03),
@@ -1253,11 +1254,10 @@ mod tests {
             pose2(3.0, 2.0, std::f64::consts::FRAC_PI_2 + 0.1),
             pose2(3.95, 2.55, std::f64::consts::PI - 0.03),
         ];
-        let refine = |layering: &LayeringConfig| {
-            let mut index_with = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
-            index_with.layering = layering.clone();
+        let mut refine = |layering: &LayeringConfig| {
+            index.layering = layering.clone();
             let mut out = Vec::new();
-            index_with.refine_and_verify(
+            index.refine_and_verify(
                 &scan,
                 &inputs.points,
                 &inputs.features,

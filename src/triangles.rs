@@ -1387,17 +1387,15 @@ struct Proposal {
     correspondences: [(usize, usize); 3],
 }
 
-/// The clustering cells within one cell of a cluster's (the 3 x 3 cells a proposal searches),
-/// as bits over the founders' cells grown by one: a proposal in a cell not marked can join no
-/// cluster. Over 2^26 cells (proposals spread over kilometres) every cell counts as marked.
-struct NearCells {
+/// A rectangle of clustering cells: the founders' cells grown by one.
+#[derive(Debug, Clone, Copy)]
+struct CellBox {
     min: (i64, i64),
     width: i64,
     height: i64,
-    bits: Option<Vec<u64>>,
 }
 
-impl NearCells {
+impl CellBox {
     fn around(cells: &[(i64, i64)]) -> Self {
         let lo = cells
             .iter()
@@ -1406,31 +1404,56 @@ impl NearCells {
             .iter()
             .fold((i64::MIN, i64::MIN), |m, c| (m.0.max(c.0), m.1.max(c.1)));
         let min = (lo.0.saturating_sub(1), lo.1.saturating_sub(1));
-        let width = hi.0.saturating_add(2).saturating_sub(min.0).max(0);
-        let height = hi.1.saturating_add(2).saturating_sub(min.1).max(0);
-        let bits = width
-            .checked_mul(height)
-            .filter(|&n| n <= 1 << 26)
-            .map(|n| vec![0u64; (n as usize).div_ceil(64)]);
         Self {
             min,
-            width,
-            height,
-            bits,
+            width: hi.0.saturating_add(2).saturating_sub(min.0).max(0),
+            height: hi.1.saturating_add(2).saturating_sub(min.1).max(0),
         }
     }
 
-    fn bit(&self, (x, y): (i64, i64)) -> Option<usize> {
+    /// Its number of cells, `None` when that overflows.
+    fn count(&self) -> Option<i64> {
+        self.width.checked_mul(self.height)
+    }
+
+    /// The row-major index of a cell, `None` outside.
+    fn index(&self, (x, y): (i64, i64)) -> Option<usize> {
         let (x, y) = (x.checked_sub(self.min.0)?, y.checked_sub(self.min.1)?);
         ((0..self.width).contains(&x) && (0..self.height).contains(&y))
             .then(|| (y * self.width + x) as usize)
+    }
+
+    /// The index of a cell whose 3 x 3 neighbours all lie inside, `None` for any other.
+    fn interior_index(&self, (x, y): (i64, i64)) -> Option<usize> {
+        let (x, y) = (x.wrapping_sub(self.min.0), y.wrapping_sub(self.min.1));
+        (x >= 1 && y >= 1 && x < self.width - 1 && y < self.height - 1)
+            .then(|| (y * self.width + x) as usize)
+    }
+}
+
+/// The clustering cells within one cell of a cluster's (the 3 x 3 cells a proposal searches),
+/// as bits over the founders' cells grown by one: a proposal in a cell not marked can join no
+/// cluster. Over 2^26 cells (proposals spread over kilometres) every cell counts as marked.
+struct NearCells {
+    cells: CellBox,
+    bits: Option<Vec<u64>>,
+}
+
+impl NearCells {
+    fn around(cells: &[(i64, i64)]) -> Self {
+        let cells = CellBox::around(cells);
+        let bits = cells
+            .count()
+            .filter(|&n| n <= 1 << 26)
+            .map(|n| vec![0u64; (n as usize).div_ceil(64)]);
+        Self { cells, bits }
     }
 
     /// Marks the 3 x 3 cells around a cluster's cell (one of the cells it was built around).
     fn mark(&mut self, (x, y): (i64, i64)) {
         for dx in -1..=1 {
             for dy in -1..=1 {
-                let Some(b) = self.bit((x + dx, y + dy)) else {
+                let Some(b) = self.cells.index((x + dx, y + dy)) else {
                     continue;
                 };
                 if let Some(bits) = &mut self.bits {
@@ -1444,7 +1467,8 @@ impl NearCells {
         let Some(bits) = &self.bits else {
             return true;
         };
-        self.bit(cell)
+        self.cells
+            .index(cell)
             .is_some_and(|b| bits[b / 64] & (1 << (b % 64)) != 0)
     }
 }
@@ -1452,14 +1476,12 @@ impl NearCells {
 /// The first and last cluster of each clustering cell (chained through `Tally::next`): dense over
 /// the [`NearCells`] box when it has at most `DENSE_CELLS` cells, a hash map of the occupied cells
 /// otherwise: a look-up's nine cells are three runs of adjacent words instead of nine hash probes.
-/// With [`Proposals`] (2026-12-24, the same hypotheses and answers): the clustering about 0.8x on
+/// With [`Proposals`] (2026-12-24, the same hypotheses and answers): the clustering 0.8-0.85x on
 /// the ACES case's queries, the hypothesis stage 0.91x there and 0.94x on Intel against the
 /// unchanged refinement (four alternating runs).
 enum ClusterCells {
     Dense {
-        min: (i64, i64),
-        width: i64,
-        height: i64,
+        cells: CellBox,
         chains: Vec<(u32, u32)>,
     },
     Sparse(HashMap<(i64, i64), (u32, u32), BuildHasherDefault<CellHasher>>),
@@ -1470,12 +1492,12 @@ impl ClusterCells {
     const DENSE_CELLS: i64 = 1 << 18;
     const EMPTY: (u32, u32) = (u32::MAX, u32::MAX);
 
+    /// Over the box of `near`, for `founders` founders.
     fn over(near: &NearCells, founders: usize) -> Self {
-        match near.width.checked_mul(near.height) {
+        let cells = near.cells;
+        match cells.count() {
             Some(n) if n <= Self::DENSE_CELLS => Self::Dense {
-                min: near.min,
-                width: near.width,
-                height: near.height,
+                cells,
                 chains: vec![Self::EMPTY; n as usize],
             },
             _ => Self::Sparse(HashMap::with_capacity_and_hasher(
@@ -1485,20 +1507,11 @@ impl ClusterCells {
         }
     }
 
-    fn slot(min: (i64, i64), width: i64, height: i64, (x, y): (i64, i64)) -> Option<usize> {
-        let (x, y) = (x.checked_sub(min.0)?, y.checked_sub(min.1)?);
-        ((0..width).contains(&x) && (0..height).contains(&y)).then(|| (y * width + x) as usize)
-    }
-
     /// The (first, last) clusters of a cell, `None` when it has none.
     fn get(&self, cell: (i64, i64)) -> Option<(u32, u32)> {
         match self {
-            Self::Dense {
-                min,
-                width,
-                height,
-                chains,
-            } => Self::slot(*min, *width, *height, cell)
+            Self::Dense { cells, chains } => cells
+                .index(cell)
                 .map(|i| chains[i])
                 .filter(|&c| c != Self::EMPTY),
             Self::Sparse(map) => map.get(&cell).copied(),
@@ -1508,18 +1521,10 @@ impl ClusterCells {
     /// Calls `visit` with the first cluster of each non-empty cell of the 3 x 3 around `cell`, in
     /// the order `dx` then `dy` from -1 to 1, until it returns true.
     fn for_each_around(&self, (kx, ky): (i64, i64), mut visit: impl FnMut(u32) -> bool) {
-        if let Self::Dense {
-            min,
-            width,
-            height,
-            chains,
-        } = self
-        {
+        if let Self::Dense { cells, chains } = self {
             // Inside the box with its ring: the nine slots without a bounds check each.
-            let (x, y) = (kx.wrapping_sub(min.0), ky.wrapping_sub(min.1));
-            if x >= 1 && y >= 1 && x < width - 1 && y < height - 1 {
-                let centre = (y * width + x) as usize;
-                let w = *width as usize;
+            if let Some(centre) = cells.interior_index((kx, ky)) {
+                let w = cells.width as usize;
                 for dx in [centre - 1, centre, centre + 1] {
                     for i in [dx - w, dx, dx + w] {
                         let (head, _) = chains[i];
@@ -1546,13 +1551,9 @@ impl ClusterCells {
     /// cluster that was last before, whose `next` becomes `new`.
     fn append(&mut self, cell: (i64, i64), new: u32) -> Option<u32> {
         let chain = match self {
-            Self::Dense {
-                min,
-                width,
-                height,
-                chains,
-            } => {
-                let i = Self::slot(*min, *width, *height, cell)
+            Self::Dense { cells, chains } => {
+                let i = cells
+                    .index(cell)
                     .expect("founders' cells lie inside the box");
                 &mut chains[i]
             }
