@@ -587,7 +587,8 @@ impl MapIndex {
         let detector = KeypointDetector::new(config.keypoints)?;
         let extractor = CifExtractor::new(config.cif)?;
         let t = Instant::now();
-        let verifier = Verifier::new(grid, config.verify.clone())?;
+        let verifier = Verifier::new(grid, config.verify.clone())?
+            .with_coarse_distance(config.layering.prerank_hit_distance_m);
         let verify_ms = elapsed_ms(t);
         let t = Instant::now();
         let features =
@@ -639,6 +640,9 @@ impl MapIndex {
     /// rebuild; consumes `self`, so a built index never changes behind a user's back).
     pub fn with_layering(mut self, layering: LayeringConfig) -> Result<Self, ConfigError> {
         layering.validate()?;
+        self.verifier = self
+            .verifier
+            .with_coarse_distance(layering.prerank_hit_distance_m);
         self.layering = layering;
         Ok(self)
     }

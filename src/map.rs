@@ -315,10 +315,16 @@ impl DistanceField {
 
     /// Distance [m] at the cell holding a map-frame point, or `None` outside the grid.
     pub fn at_point(&self, p_map: &Point2<f64>) -> Option<f32> {
+        self.index_of(p_map).map(|i| self.distances_m[i])
+    }
+
+    /// The row-major index of the cell holding a map-frame point (that of
+    /// [`distances_m`](Self::distances_m) and of the grid's cells), or `None` outside the grid.
+    pub fn index_of(&self, p_map: &Point2<f64>) -> Option<usize> {
         let p = self.map_from_grid.inverse_transform_point(p_map);
         let col = axis_cell(p.x, self.resolution_m, self.inverse_resolution, self.width)?;
         let row = axis_cell(p.y, self.resolution_m, self.inverse_resolution, self.height)?;
-        Some(self.distances_m[row * self.width + col])
+        Some(row * self.width + col)
     }
 
     /// All distances, row-major, row 0 at the bottom [m].

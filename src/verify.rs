@@ -205,6 +205,7 @@ impl PoseScore {
 }
 
 /// How the map explains one endpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Hit {
     /// Within `hit_distance_m` of an occupied cell.
     Strict,
@@ -224,18 +225,81 @@ enum Hit {
 pub struct Verifier {
     grid: OccupancyGrid,
     distances: DistanceField,
+    /// Per cell (row-major, as `distances`), what the endpoint tests read: the bits of
+    /// [`CellClass`], one byte instead of a distance and a cell state. The endpoint counts of every
+    /// bound and the coarse counts that rank hypotheses read only these, a quarter of the bytes
+    /// the distance field takes, so more of them stay in cache.
+    classes: Vec<u8>,
+    /// The distance [m] whose bit `CellClass::COARSE` holds ([`Self::with_coarse_distance`]).
+    coarse_distance_m: Option<f64>,
     config: VerifyConfig,
+}
+
+/// The bits of [`Verifier`]'s cell classes.
+struct CellClass;
+
+impl CellClass {
+    /// Within `hit_distance_m` of an occupied cell.
+    const STRICT: u8 = 1;
+    /// Unknown and within `unknown_hit_distance_m` of an occupied cell.
+    const NEAR_UNKNOWN: u8 = 2;
+    /// Not occupied and at least `min_clearance_m` from an occupied cell: the laser may stand.
+    const STAND: u8 = 4;
+    /// Within the coarse distance of an occupied cell.
+    const COARSE: u8 = 8;
 }
 
 impl Verifier {
     /// Precomputes the distance field of `grid`.
     pub fn new(grid: &OccupancyGrid, config: VerifyConfig) -> Result<Self, ConfigError> {
         config.validate()?;
+        let distances = grid.distance_field();
+        let classes = grid
+            .cells()
+            .iter()
+            .zip(distances.distances_m())
+            .map(|(&value, &d)| {
+                let (d, state) = (d as f64, OccupancyGrid::classify(value));
+                let mut class = 0;
+                if d <= config.hit_distance_m {
+                    class |= CellClass::STRICT;
+                }
+                if d <= config.unknown_hit_distance_m && state == CellState::Unknown {
+                    class |= CellClass::NEAR_UNKNOWN;
+                }
+                if state != CellState::Occupied && d >= config.min_clearance_m {
+                    class |= CellClass::STAND;
+                }
+                class
+            })
+            .collect();
         Ok(Self {
             grid: grid.clone(),
-            distances: grid.distance_field(),
+            distances,
+            classes,
+            coarse_distance_m: None,
             config,
         })
+    }
+
+    /// The verifier with the cells within `distance_m` of an occupied cell marked, so that
+    /// [`coarse_hits`](Self::coarse_hits) at that distance reads one byte per endpoint.
+    pub fn with_coarse_distance(mut self, distance_m: f64) -> Self {
+        for (class, &d) in self.classes.iter_mut().zip(self.distances.distances_m()) {
+            *class &= !CellClass::COARSE;
+            if d as f64 <= distance_m {
+                *class |= CellClass::COARSE;
+            }
+        }
+        self.coarse_distance_m = Some(distance_m);
+        self
+    }
+
+    /// The class bits of the cell holding `p_map` (0 outside the grid: no hit, no standing).
+    fn class_at(&self, p_map: &Point2<f64>) -> u8 {
+        self.distances
+            .index_of(p_map)
+            .map_or(0, |i| self.classes[i])
     }
 
     /// The settings.
@@ -435,19 +499,21 @@ impl Verifier {
         if !self.laser_may_stand(&laser) {
             return can_beat(0, 0).then_some(0);
         }
+        let precomputed = self.coarse_distance_m == Some(distance_m);
         let mut hits = 0;
         for (i, p) in endpoints.iter().enumerate() {
             if !can_beat(hits, endpoints.len() - i) {
                 return None;
             }
             let end = map_from_laser * *p;
-            if self
-                .distances
-                .at_point(&end)
-                .is_some_and(|d| d as f64 <= distance_m)
-            {
-                hits += 1;
-            }
+            let hit = if precomputed {
+                self.class_at(&end) & CellClass::COARSE != 0
+            } else {
+                self.distances
+                    .at_point(&end)
+                    .is_some_and(|d| d as f64 <= distance_m)
+            };
+            hits += usize::from(hit);
         }
         can_beat(hits, 0).then_some(hits)
     }
@@ -455,28 +521,18 @@ impl Verifier {
     /// Whether the laser may stand at `laser` for scoring: in free space and at least
     /// `min_clearance_m` from a wall.
     fn laser_may_stand(&self, laser: &Point2<f64>) -> bool {
-        self.in_free_space(laser)
-            && self
-                .distances
-                .at_point(laser)
-                .is_some_and(|d| d as f64 >= self.config.min_clearance_m)
+        self.class_at(laser) & CellClass::STAND != 0
     }
 
     /// How the map explains a beam's endpoint (map frame).
     fn hit(&self, end: &Point2<f64>) -> Hit {
-        let c = &self.config;
-        match self.distances.at_point(end) {
-            Some(d) if d as f64 <= c.hit_distance_m => Hit::Strict,
-            Some(d)
-                if d as f64 <= c.unknown_hit_distance_m
-                    && self
-                        .grid
-                        .world_to_cell(end)
-                        .is_some_and(|cell| self.grid.state(cell) == CellState::Unknown) =>
-            {
-                Hit::NearUnknown
-            }
-            _ => Hit::Miss,
+        let class = self.class_at(end);
+        if class & CellClass::STRICT != 0 {
+            Hit::Strict
+        } else if class & CellClass::NEAR_UNKNOWN != 0 {
+            Hit::NearUnknown
+        } else {
+            Hit::Miss
         }
     }
 
@@ -738,6 +794,66 @@ mod tests {
                 .laser_in_free_space
         );
         assert_eq!(verifier.score(&scan, &pose2(0.0, 2.0, 0.0)).score, 0.0);
+    }
+
+    #[test]
+    fn cell_classes_answer_as_the_distance_field_and_the_cell_states() {
+        let grid = room();
+        let field = grid.distance_field();
+        let state = |p: &Point2<f64>| grid.world_to_cell(p).map(|c| grid.state(c));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        // No clearance: only the cell state keeps the laser out of walls.
+        for min_clearance_m in [0.15, 0.0] {
+            let config = VerifyConfig {
+                // Apart, so that each bit is tested on its own.
+                hit_distance_m: 0.1,
+                unknown_hit_distance_m: 0.2,
+                min_clearance_m,
+                ..VerifyConfig::default()
+            };
+            let plain = Verifier::new(&grid, config.clone()).unwrap();
+            let coarse = Verifier::new(&grid, config.clone())
+                .unwrap()
+                .with_coarse_distance(0.3);
+            let mut seen = [0usize; 4];
+            for _ in 0..20_000 {
+                let p = Point2::new(rng.random_range(-1.5..11.5), rng.random_range(-1.5..5.5));
+                let expected_hit = match field.at_point(&p) {
+                    Some(d) if d as f64 <= config.hit_distance_m => Hit::Strict,
+                    Some(d)
+                        if d as f64 <= config.unknown_hit_distance_m
+                            && state(&p) == Some(CellState::Unknown) =>
+                    {
+                        Hit::NearUnknown
+                    }
+                    _ => Hit::Miss,
+                };
+                assert_eq!(coarse.hit(&p), expected_hit, "{p}");
+                let stands = state(&p).is_some_and(|s| s != CellState::Occupied)
+                    && field
+                        .at_point(&p)
+                        .is_some_and(|d| d as f64 >= config.min_clearance_m);
+                assert_eq!(coarse.laser_may_stand(&p), stands, "{p}");
+                seen[expected_hit as usize] += 1;
+                seen[3] += usize::from(stands);
+            }
+            assert!(seen.iter().all(|&n| n > 100), "{seen:?}");
+            // The coarse bit counts as the field does, at its distance and at any other.
+            let truth = pose2(6.5, 2.2, 0.3);
+            let scan = simulate(&grid, &truth);
+            let endpoints: Vec<Point2<f64>> =
+                scan.endpoints().into_iter().map(|(_, p)| p).collect();
+            for _ in 0..300 {
+                let pose = random_pose_around_the_room(&mut rng);
+                for distance in [0.3, 0.2] {
+                    assert_eq!(
+                        coarse.coarse_hits(&endpoints, &pose, distance, None),
+                        plain.coarse_hits(&endpoints, &pose, distance, None),
+                        "{pose:?} {distance}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
