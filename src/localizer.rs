@@ -163,6 +163,14 @@ pub struct LayeringConfig {
     ///   median about 0.75x, but `auto` 85.7 / 1.9 on the 1423 (the Infinite Corridor 70.2 / 5.7
     ///   against 69.5 / 0.7: repeated corridor sections 9 and 37 m apart, answered by the fast path
     ///   alone with no runner-up); the 5 best by the coarse share alone, 85.7 / 2.0.
+    /// - 2026-12-24, later (the same 295 interleaved, pooled medians against these defaults): probes
+    ///   of 1 iteration with bands of 0.2, 0.25 and 0.3, 0.96x, 0.98x and 0.98x; only the first pose
+    ///   in full, 0.965x; both, with a band of 0.25, 0.93x. That last on the 1423: `auto` 85.2 / 1.5
+    ///   and `cif` 77.7 / 3.9 as with the defaults, but 5 outcomes of `auto` moved: the Intel case's
+    ///   query 194 from right to wrong (the truth, second by support, stopped as a probe after one
+    ///   iteration, so a 180-degree twin was answered alone), freiburg-079 1356 from ambiguous to
+    ///   wrong, 400 and 1306 from wrong to abstentions, the corridor's 886 from ambiguous to right.
+    ///   Not taken: a new wrong answer on the Intel case, whose wrong-rate bar is the tightest.
     pub full_refinements: usize,
     /// See `full_refinements`. Default 2.
     pub probe_iterations: usize,
