@@ -796,7 +796,9 @@ impl FeatureSimilarity {
 /// border, a short list) instead of a k-d tree descent (which was most of ICP's time).
 struct NearestLookup {
     min_corner: Point2<f64>,
-    cell_m: f64,
+    /// `1 / cell` [1/m], kept so that a query multiplies: a division per point and iteration was
+    /// in the loop (the compiler cannot hoist it past the entries' stores).
+    inverse_cell_m: f64,
     width: usize,
     height: usize,
     /// Per cell, row-major, the distinct points nearest to the 3 x 3 cells around it (the points a
@@ -936,7 +938,7 @@ impl NearestLookup {
         lists.shrink_to_fit();
         Some(Self {
             min_corner,
-            cell_m,
+            inverse_cell_m: 1.0 / cell_m,
             width,
             height,
             neighbourhood,
@@ -948,7 +950,7 @@ impl NearestLookup {
     /// `q`'s cell's entry in `own`, the point nearest to the cell's centre (`u32::MAX` outside the
     /// grid or beyond the padding).
     fn own_entry(&self, q: &Point2<f64>) -> u32 {
-        let inv = 1.0 / self.cell_m;
+        let inv = self.inverse_cell_m;
         let col = (q.x - self.min_corner.x) * inv;
         let row = (q.y - self.min_corner.y) * inv;
         if !(col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64) {
@@ -965,7 +967,7 @@ impl NearestLookup {
 
     /// `q`'s cell's entry in `neighbourhood` (`u32::MAX` outside the grid or on its outer ring).
     fn neighbourhood_entry(&self, q: &Point2<f64>) -> u32 {
-        let inv = 1.0 / self.cell_m;
+        let inv = self.inverse_cell_m;
         let col = (q.x - self.min_corner.x) * inv;
         let row = (q.y - self.min_corner.y) * inv;
         // The padding leaves a ring of cells with no point in it, so the neighbours exist. The bounds
