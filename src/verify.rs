@@ -250,7 +250,7 @@ impl CellClass {
 }
 
 impl Verifier {
-    /// Precomputes the distance field of `grid`.
+    /// Precomputes the distance field of `grid` and its cell classes (one byte per cell).
     pub fn new(grid: &OccupancyGrid, config: VerifyConfig) -> Result<Self, ConfigError> {
         config.validate()?;
         let distances = grid.distance_field();
