@@ -2132,14 +2132,19 @@ mod tests {
         assert!(few.iter().all(|v| field.at_point(v).unwrap() as f64 >= 0.3));
     }
 
+    /// Fewer than `most` random clustering cells (at least one), coordinates in `[-span, span)`.
+    fn random_cells(rng: &mut impl rand::Rng, most: usize, span: i64) -> Vec<(i64, i64)> {
+        (0..rng.random_range(1..most))
+            .map(|_| (rng.random_range(-span..span), rng.random_range(-span..span)))
+            .collect()
+    }
+
     #[test]
     fn near_cells_hold_exactly_the_cells_within_one_of_a_marked_cell() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         for _ in 0..200 {
-            let cells: Vec<(i64, i64)> = (0..rng.random_range(1..20))
-                .map(|_| (rng.random_range(-30..30), rng.random_range(-30..30)))
-                .collect();
+            let cells = random_cells(&mut rng, 20, 30);
             let mut near = NearCells::around(&cells);
             let marked: Vec<(i64, i64)> = cells
                 .iter()
@@ -2165,12 +2170,10 @@ mod tests {
 
     #[test]
     fn dense_cluster_cells_chain_and_visit_as_the_hash_map_does() {
-        use rand::{Rng, SeedableRng};
+        use rand::SeedableRng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         for _ in 0..100 {
-            let cells: Vec<(i64, i64)> = (0..rng.random_range(1..40))
-                .map(|_| (rng.random_range(-12..12), rng.random_range(-12..12)))
-                .collect();
+            let cells = random_cells(&mut rng, 40, 12);
             let near = NearCells::around(&cells);
             let mut dense = ClusterCells::over(&near, cells.len());
             assert!(matches!(dense, ClusterCells::Dense { .. }));

@@ -285,6 +285,10 @@ impl Verifier {
     /// The verifier with the cells within `distance_m` of an occupied cell marked, so that
     /// [`coarse_hits`](Self::coarse_hits) at that distance reads one byte per endpoint.
     pub fn with_coarse_distance(mut self, distance_m: f64) -> Self {
+        // `MapIndex::with_layering` sets it again on every switch; most keep the distance.
+        if self.coarse_distance_m == Some(distance_m) {
+            return self;
+        }
         for (class, &d) in self.classes.iter_mut().zip(self.distances.distances_m()) {
             *class &= !CellClass::COARSE;
             if d as f64 <= distance_m {
