@@ -800,7 +800,10 @@ struct NearestLookup {
     /// in the loop (the compiler cannot hoist it past the entries' stores).
     inverse_cell_m: f64,
     width: usize,
-    height: usize,
+    /// The width and the height in cells as floats, for the bounds tests of a query's cell:
+    /// converted once here instead of per query (an unsigned conversion is several instructions).
+    width_f: f64,
+    height_f: f64,
     /// Per cell, row-major, the distinct points nearest to the 3 x 3 cells around it (the points a
     /// query in the cell compares): one point index when they agree (most cells), `LIST | offset`
     /// into `lists` when they do not, `u32::MAX` when none is within the padding (no correspondence
@@ -821,6 +824,15 @@ struct NearestLookup {
     own: Vec<u32>,
     /// `count, index, index, ...` for each cell whose neighbourhood holds several points.
     lists: Vec<u32>,
+}
+
+/// The row-major index of the cell at `(col, row)`, both already known to lie in `[0, width)` and
+/// `[0, height)`: truncated through `i64`, whose saturating conversion takes a few instructions
+/// where `usize`'s takes a dozen (the same values in range; every point of every ICP iteration
+/// converts two).
+#[inline(always)]
+fn cell_index(col: f64, row: f64, width: usize) -> usize {
+    row as i64 as usize * width + col as i64 as usize
 }
 
 /// Flag of a [`NearestLookup::neighbourhood`] entry that points into `lists`.
@@ -940,7 +952,8 @@ impl NearestLookup {
             min_corner,
             inverse_cell_m: 1.0 / cell_m,
             width,
-            height,
+            width_f: width as f64,
+            height_f: height as f64,
             neighbourhood,
             own: nearest,
             lists,
@@ -953,10 +966,10 @@ impl NearestLookup {
         let inv = self.inverse_cell_m;
         let col = (q.x - self.min_corner.x) * inv;
         let row = (q.y - self.min_corner.y) * inv;
-        if !(col >= 0.0 && row >= 0.0 && col < self.width as f64 && row < self.height as f64) {
+        if !(col >= 0.0 && row >= 0.0 && col < self.width_f && row < self.height_f) {
             return u32::MAX;
         }
-        self.own[row as usize * self.width + col as usize]
+        self.own[cell_index(col, row, self.width)]
     }
 
     /// The nearest of the points stored in the 3 x 3 cells around `q`'s cell, by true distance:
@@ -973,14 +986,10 @@ impl NearestLookup {
         // The padding leaves a ring of cells with no point in it, so the neighbours exist. The bounds
         // hold for the unrounded quotients exactly when they hold for their floors, and truncation
         // is then the floor (without its libm call).
-        if !(col >= 1.0
-            && row >= 1.0
-            && col < self.width as f64 - 1.0
-            && row < self.height as f64 - 1.0)
-        {
+        if !(col >= 1.0 && row >= 1.0 && col < self.width_f - 1.0 && row < self.height_f - 1.0) {
             return u32::MAX;
         }
-        self.neighbourhood[row as usize * self.width + col as usize]
+        self.neighbourhood[cell_index(col, row, self.width)]
     }
 
     /// Reads the first point or list word each entry names, so that their misses overlap.
