@@ -343,10 +343,13 @@ impl DistanceField {
 #[inline]
 fn axis_cell(x: f64, resolution: f64, inverse: f64, count: usize) -> Option<usize> {
     let product = x * inverse;
-    let whole = product as usize;
+    // Truncated through `i64`, whose conversions each way are one instruction (`usize`'s were a
+    // dozen, on every endpoint and tracing step). A negative product has a negative or zero
+    // fraction, which the test below refuses, as it refused `usize`'s zero.
+    let whole = product as i64;
     let fraction = product - whole as f64;
-    if whole < count.min(1 << 30) && (1e-6..=1.0 - 1e-6).contains(&fraction) {
-        return Some(whole);
+    if (1e-6..=1.0 - 1e-6).contains(&fraction) && (whole as u64) < count.min(1 << 30) as u64 {
+        return Some(whole as usize);
     }
     let quotient = x / resolution;
     (quotient >= 0.0 && quotient < count as f64).then_some(quotient as usize)
@@ -455,6 +458,10 @@ mod tests {
                 f64::INFINITY,
                 f64::NEG_INFINITY,
                 1e300,
+                -1e300,
+                1e19,
+                -1e19,
+                -0.5,
                 -1e-300,
             ] {
                 assert_eq!(
