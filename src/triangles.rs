@@ -1315,7 +1315,8 @@ impl<'a> SimilarityMemo<'a> {
             column_of,
             columns: used.len(),
             block_of: vec![u32::MAX; map.len()],
-            values: Vec::new(),
+            // Room for the keypoints a scan typically touches (1300 on Intel, 3200 on ACES).
+            values: Vec::with_capacity(used.len() * map.len().min(1 << 12)),
         }
     }
 
@@ -1349,10 +1350,12 @@ struct Proposals {
 
 impl Proposals {
     fn new(founding: f64) -> Self {
+        // Room for a typical scan's proposals (about a thousand founders and four thousand
+        // joiners on ACES), so that they are not copied over and over as the vectors grow.
         Self {
             founding,
-            founders: Vec::new(),
-            joiners: Vec::new(),
+            founders: Vec::with_capacity(1 << 10),
+            joiners: Vec::with_capacity(1 << 12),
         }
     }
 
