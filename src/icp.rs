@@ -618,13 +618,12 @@ impl IcpMap {
         max_distance: f64,
     ) -> Linearization {
         let stride = self.config.approximate_stride.max(1);
-        let entries = located(scan_points, stride, x, |q| lookup.own_entry(q));
-        let mut out =
-            self.linearize_points(scan_points, stride, x, max_distance, entries, |entry, _| {
-                let [px, py, nx, ny] = *self.packed.get(entry as usize)?;
-                let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
-                Some((Point2::new(px as f64, py as f64), normal))
-            });
+        let points = located(scan_points, stride, x, |q| lookup.own_entry(q));
+        let mut out = self.linearize_points(&points, max_distance, |entry, _| {
+            let [px, py, nx, ny] = *self.packed.get(entry as usize)?;
+            let normal = (!nx.is_nan()).then(|| Vector2::new(nx as f64, ny as f64));
+            Some((Point2::new(px as f64, py as f64), normal))
+        });
         if stride > 1 {
             out.scale_dense(stride);
         }
@@ -643,54 +642,47 @@ impl IcpMap {
         let target = |nearest: usize| (self.points[nearest], self.normals[nearest]);
         let mut out = match &self.lookup {
             Some(lookup) => {
-                let entries = located(scan_points, 1, x, |q| lookup.neighbourhood_entry(q));
-                lookup.touch(&entries, &self.points);
-                self.linearize_points(scan_points, 1, x, max_distance, entries, |entry, q| {
+                let points = located(scan_points, 1, x, |q| lookup.neighbourhood_entry(q));
+                lookup.touch(&points, &self.points);
+                self.linearize_points(&points, max_distance, |entry, q| {
                     lookup.resolve(entry, q, &self.points).map(target)
                 })
             }
             // No lookup grid (a map too large for it): the tree, which needs no entries.
-            None => self.linearize_points(
-                scan_points,
-                1,
-                x,
-                max_distance,
-                std::iter::repeat(0),
-                |_, q| self.nearest_point(q).map(target),
-            ),
+            None => {
+                let points = located(scan_points, 1, x, |_| 0);
+                self.linearize_points(&points, max_distance, |_, q| {
+                    self.nearest_point(q).map(target)
+                })
+            }
         };
         self.add_features(scan_features, similarity, x, &mut out);
         out
     }
 
-    /// The dense terms of every `stride`-th scan point at pose `x`, each with the map point and
-    /// normal that `resolve` gives for its transformed position and its entry from [`located`]
-    /// (dropped beyond `max_distance`). All points are located first, then resolved: each pass's
-    /// reads are independent of one another, so their cache misses overlap, where one pass would
-    /// have each point's second read wait for its first.
+    /// The dense terms of the located scan points, each with the map point and normal that
+    /// `resolve` gives for its entry and transformed position (dropped beyond `max_distance`). All
+    /// points are located first, then resolved: each pass's reads are independent of one another,
+    /// so their cache misses overlap, where one pass would have each point's second read wait for
+    /// its first.
     fn linearize_points(
         &self,
-        scan_points: &[Point2<f64>],
-        stride: usize,
-        x: &Vector3<f64>,
+        points: &[Located],
         max_distance: f64,
-        entries: impl IntoIterator<Item = u32>,
         resolve: impl Fn(u32, &Point2<f64>) -> Option<(Point2<f64>, Option<Vector2<f64>>)>,
     ) -> Linearization {
         let c = &self.config;
-        let transformed = transformer(x);
         let mut out = Linearization::default();
         let max_d2 = max_distance * max_distance;
-        for (p, entry) in scan_points.iter().step_by(stride).zip(entries) {
-            let (rp, q) = transformed(p);
-            let Some((target, normal)) = resolve(entry, &q) else {
+        for point in points {
+            let Some((target, normal)) = resolve(point.entry, &point.in_map) else {
                 continue;
             };
-            let error = q - target;
+            let error = point.in_map - target;
             if error.norm_squared() > max_d2 {
                 continue;
             }
-            out.add_point(&error, &rp, normal, c);
+            out.add_point(&error, &point.rotated, normal, c);
         }
         out
     }
@@ -750,18 +742,35 @@ fn transformer(x: &Vector3<f64>) -> impl Fn(&Point2<f64>) -> (Vector2<f64>, Poin
     }
 }
 
-/// The lookup entry that `locate` reads for every `stride`-th scan point at pose `x`.
+/// A scan point at a pose, with its lookup entry.
+struct Located {
+    /// The rotated point (without the translation): the lever of the rotation terms.
+    rotated: Vector2<f64>,
+    /// The point in the map frame.
+    in_map: Point2<f64>,
+    entry: u32,
+}
+
+/// Every `stride`-th scan point at pose `x` with the lookup entry that `locate` reads for it: each
+/// point is transformed once per iteration, here, and the linearization reads the result.
 fn located(
     scan_points: &[Point2<f64>],
     stride: usize,
     x: &Vector3<f64>,
     locate: impl Fn(&Point2<f64>) -> u32,
-) -> Vec<u32> {
+) -> Vec<Located> {
     let transformed = transformer(x);
     scan_points
         .iter()
         .step_by(stride)
-        .map(|p| locate(&transformed(p).1))
+        .map(|p| {
+            let (rotated, in_map) = transformed(p);
+            Located {
+                rotated,
+                entry: locate(&in_map),
+                in_map,
+            }
+        })
         .collect()
 }
 
@@ -993,9 +1002,9 @@ impl NearestLookup {
     }
 
     /// Reads the first point or list word each entry names, so that their misses overlap.
-    fn touch(&self, entries: &[u32], points: &[Point2<f64>]) {
+    fn touch(&self, located: &[Located], points: &[Point2<f64>]) {
         let mut sum = 0.0;
-        for &entry in entries {
+        for entry in located.iter().map(|l| l.entry) {
             if entry == u32::MAX {
                 continue;
             }
