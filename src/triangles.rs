@@ -959,6 +959,8 @@ impl MapFeatures {
         let mut similarity = SimilarityMemo::new(scan_descriptors, &used, &self.histograms32);
 
         if c.use_triangles {
+            // The look-ups' runs and passing triangles, reused across the scan's triangles.
+            let mut scratch = TriangleScratch::default();
             for z in 2..corners.len() {
                 for y in 1..z {
                     if !in_range((point(corners[y]) - point(corners[z])).norm()) {
@@ -983,6 +985,7 @@ impl MapFeatures {
                             &mut similarity,
                             &mut proposals,
                             &mut stats,
+                            &mut scratch,
                         );
                     }
                 }
@@ -1055,6 +1058,10 @@ impl MapFeatures {
 
     /// Looks one scan triangle up in the index and appends the proposals of the matches (the scan's
     /// descriptors are those `similarity` scores).
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the scan side's state, passed down as it is"
+    )]
     fn match_triangle(
         &self,
         ids: &[usize; 3],
@@ -1063,6 +1070,7 @@ impl MapFeatures {
         similarity: &mut SimilarityMemo,
         proposals: &mut Proposals,
         stats: &mut HypothesisStats,
+        scratch: &mut TriangleScratch,
     ) {
         let c = &self.config;
         let tol = c.side_tolerance_m;
@@ -1070,8 +1078,7 @@ impl MapFeatures {
         // Which side is shortest can differ between scan and map when two sides are within tolerance:
         // every cyclic rotation whose first side could be the shortest is looked up.
         let shortest = canon.sides_m[0];
-        let mut windows: Vec<std::ops::Range<usize>> = Vec::new();
-        let mut passing: Vec<usize> = Vec::new();
+        let TriangleScratch { windows, passing } = scratch;
         for rot in 0..3 {
             let sides = [0, 1, 2].map(|k| canon.sides_m[(k + rot) % 3]);
             if sides[0] > shortest + 2.0 * tol {
@@ -1172,6 +1179,15 @@ impl MapFeatures {
             }
         }
     }
+}
+
+/// Working memory of [`MapFeatures::match_triangle`], reused across a scan's triangles.
+#[derive(Default)]
+struct TriangleScratch {
+    /// The runs of one look-up, then the windows of their third sides.
+    windows: Vec<std::ops::Range<usize>>,
+    /// The triangles of the windows whose direction codes pass.
+    passing: Vec<usize>,
 }
 
 /// Start of each `(c0, c1, bin)` run in the sorted triangle list (first two side cells in

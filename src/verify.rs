@@ -381,7 +381,11 @@ impl Verifier {
         let resolution = self.grid.resolution_m();
         let step_min = 0.5 * resolution;
         // The beams of this phase that get traced: (direction, distance so far, where to stop).
+        // Room for the phase's share of the beams: a collect of a filtered iterator grows the
+        // vector from 4 (four copies for a 180-beam scan, on every phase of every trace).
         let mut marching: Vec<(Vector2<f64>, f64, f64)> =
+            Vec::with_capacity(scan.ranges_m.len().div_ceil(TRACE_PHASES));
+        marching.extend(
             beam_directions(scan, heading(map_from_laser))
                 .filter(|&(i, _)| i % TRACE_PHASES == phase)
                 .filter_map(|(i, direction)| {
@@ -391,8 +395,8 @@ impl Verifier {
                         0.0,
                         r - c.through_wall_margin_m,
                     ))
-                })
-                .collect();
+                }),
+        );
         // Sphere tracing on the distance field: a step of (distance - one cell) cannot jump over an
         // occupied cell, so the march is exact to a cell and takes few steps in open space. Each
         // step waits on the distance read before it, so the beams march in turn, one step each per
