@@ -115,8 +115,45 @@ pub fn histogram_intersection(a: &[f64; DESCRIPTOR_LEN], b: &[f64; DESCRIPTOR_LE
 
 /// [`histogram_intersection`] in single precision (eight lanes): the fast path's matching scores
 /// tens of thousands of keypoint pairs per scan, and the map side's histograms in `f32` take half
-/// the memory reads. Within 1e-6 of the double-precision value.
+/// the memory reads. Within 1e-6 of the double-precision value. On x86-64 the eight lanes are two
+/// SSE registers (`minps`): `f32::min`'s rule for NaN kept it scalar, 131 instructions a call
+/// against about 50. The value is that of [`histogram_intersection_f32_scalar`], bit for bit, for
+/// histograms without NaN (a descriptor's bins are counts over their sum, or 0).
 pub fn histogram_intersection_f32(a: &[f32; DESCRIPTOR_LEN], b: &[f32; DESCRIPTOR_LEN]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{
+            _mm_add_ps, _mm_loadu_ps, _mm_min_ps, _mm_setzero_ps, _mm_storeu_ps,
+        };
+        let mut lanes = [0.0f32; 8];
+        // SAFETY: SSE is part of every x86-64 target; each load reads four floats of a 32-float
+        // array (offsets 0 to 28), each store writes four of the eight lanes.
+        unsafe {
+            let (mut low, mut high) = (_mm_setzero_ps(), _mm_setzero_ps());
+            for offset in (0..DESCRIPTOR_LEN).step_by(8) {
+                let (a, b) = (a.as_ptr().add(offset), b.as_ptr().add(offset));
+                low = _mm_add_ps(low, _mm_min_ps(_mm_loadu_ps(a), _mm_loadu_ps(b)));
+                high = _mm_add_ps(
+                    high,
+                    _mm_min_ps(_mm_loadu_ps(a.add(4)), _mm_loadu_ps(b.add(4))),
+                );
+            }
+            _mm_storeu_ps(lanes.as_mut_ptr(), low);
+            _mm_storeu_ps(lanes.as_mut_ptr().add(4), high);
+        }
+        let sum = ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3]))
+            + ((lanes[4] + lanes[5]) + (lanes[6] + lanes[7]));
+        f64::from(sum) / 4.0
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    histogram_intersection_f32_scalar(a, b)
+}
+
+/// [`histogram_intersection_f32`] in plain Rust: the same eight lanes, summed in the same order.
+pub fn histogram_intersection_f32_scalar(
+    a: &[f32; DESCRIPTOR_LEN],
+    b: &[f32; DESCRIPTOR_LEN],
+) -> f64 {
     let mut lanes = [0.0f32; 8];
     for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
         for k in 0..8 {
@@ -382,6 +419,36 @@ mod tests {
         let a = histograms();
         let a32 = a.map(|v| v as f32);
         assert!((histogram_intersection_f32(&a32, &a32) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_vector_intersection_is_the_scalar_one_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // Random bins, some empty (as a descriptor's are) and some whole histograms empty.
+        let mut histograms = || -> [f32; DESCRIPTOR_LEN] {
+            let empty_block = rng.random_range(0..6);
+            std::array::from_fn(|k| {
+                if k / BINS == empty_block || rng.random_bool(0.3) {
+                    0.0
+                } else {
+                    rng.random_range(0.0..1.0)
+                }
+            })
+        };
+        for _ in 0..20_000 {
+            let (a, b) = (histograms(), histograms());
+            assert_eq!(
+                histogram_intersection_f32(&a, &b).to_bits(),
+                histogram_intersection_f32_scalar(&a, &b).to_bits(),
+                "{a:?} {b:?}"
+            );
+        }
+        let zeros = [0.0f32; DESCRIPTOR_LEN];
+        assert_eq!(
+            histogram_intersection_f32(&zeros, &zeros).to_bits(),
+            0.0f64.to_bits()
+        );
     }
 
     #[test]

@@ -1340,8 +1340,9 @@ impl<'a> SimilarityMemo<'a> {
     fn get(&mut self, s: usize, m: usize) -> f64 {
         if self.block_of[m] == u32::MAX {
             self.block_of[m] = (self.values.len() / self.columns) as u32;
+            // `resize` took about 140 instructions a block; this is a plain loop of stores.
             self.values
-                .resize(self.values.len() + self.columns, f32::NAN);
+                .extend(std::iter::repeat_n(f32::NAN, self.columns));
         }
         let i = self.block_of[m] as usize * self.columns + self.column_of[s] as usize;
         let slot = &mut self.values[i];
