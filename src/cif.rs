@@ -31,10 +31,10 @@
 //!   (paper, Sec. 3.5), guarded against `C = 0`.
 
 use crate::error::ConfigError;
-use crate::geometry::angle_diff;
+use crate::geometry::{angle_diff, floor_i64};
 use crate::keypoints::Keypoint;
 use crate::resample::Polyline;
-use nalgebra::Point2;
+use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -205,23 +205,48 @@ impl CifExtractor {
     /// Paper step (2), second half: one descriptor per keypoint, in keypoint order. `polylines` must be the
     /// slice the keypoints were detected on; a keypoint whose polyline or index is out of range is skipped.
     pub fn describe(&self, polylines: &[Polyline], keypoints: &[Keypoint]) -> Vec<Descriptor> {
+        // The directions of each polyline's segments, computed when a neighbourhood first needs
+        // them: the neighbourhoods of near keypoints and the two scales of one share segments.
+        let mut segments: Vec<Vec<f64>> = vec![Vec::new(); polylines.len()];
+        let mut spokes = Vec::new();
         keypoints
             .iter()
             .filter_map(|kp| {
                 let polyline = polylines.get(kp.polyline)?;
-                (kp.index < polyline.len() && kp.direction_rad.is_finite())
-                    .then(|| self.describe_one(polyline, kp))
+                (kp.index < polyline.len() && kp.direction_rad.is_finite()).then(|| {
+                    let segments = &mut segments[kp.polyline];
+                    if segments.is_empty() {
+                        segments.resize(polyline.len(), NOT_YET);
+                    }
+                    self.describe_one(polyline, kp, segments, &mut spokes)
+                })
             })
             .collect()
     }
 
-    fn describe_one(&self, polyline: &Polyline, kp: &Keypoint) -> Descriptor {
+    /// `segments`: the polyline's segment directions so far (see [`segment_direction`]);
+    /// `spokes`: working memory.
+    fn describe_one(
+        &self,
+        polyline: &Polyline,
+        kp: &Keypoint,
+        segments: &mut [f64],
+        spokes: &mut Vec<f64>,
+    ) -> Descriptor {
         let mut histograms = [0.0; DESCRIPTOR_LEN];
         let m = self.config.neighbourhood_points;
+        // The directions from the keypoint to its neighbours over the larger scale's range, which
+        // holds the smaller's: each computed once for both.
+        let (lo, hi) = neighbourhood(polyline, kp.index, 2 * m);
+        let p = polyline.points_m[kp.index];
+        spokes.clear();
+        spokes.extend(
+            (lo..=hi).map(|d| direction(polyline.points_m[wrapped(polyline, kp.index, d)] - p)),
+        );
         for (scale, half_width) in [m, 2 * m].into_iter().enumerate() {
             let (sp, rest) =
                 histograms[scale * 2 * BINS..(scale + 1) * 2 * BINS].split_at_mut(BINS);
-            self.fill(polyline, kp, half_width, sp, rest);
+            self.fill(polyline, kp, half_width, (spokes, lo), segments, sp, rest);
         }
         Descriptor {
             keypoint: *kp,
@@ -229,51 +254,38 @@ impl CifExtractor {
         }
     }
 
-    /// Fills `H_SP` and `H_SD` of one scale, then normalises each to sum 1.
+    /// Fills `H_SP` and `H_SD` of one scale, then normalises each to sum 1. `spokes` holds the
+    /// directions from the keypoint to its neighbours from offset `spokes.1` on.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the keypoint's shared directions, passed down"
+    )]
     fn fill(
         &self,
         polyline: &Polyline,
         kp: &Keypoint,
         half_width: usize,
+        spokes: (&[f64], isize),
+        segments: &mut [f64],
         sp: &mut [f64],
         sd: &mut [f64],
     ) {
-        let n = polyline.len();
-        let i = kp.index;
-        let p = polyline.points_m[i];
-        // Index range [lo, hi] relative to i; on a closed polyline at most n - 1 distinct neighbours.
-        let (lo, hi) = if polyline.closed {
-            let w = half_width.min((n - 1) / 2) as isize;
-            (-w, w)
-        } else {
-            (
-                -(half_width.min(i) as isize),
-                half_width.min(n - 1 - i) as isize,
-            )
-        };
-        let point = |d: isize| -> Point2<f64> {
-            let j = (i as isize + d).rem_euclid(n as isize) as usize;
-            polyline.points_m[j]
-        };
+        let (lo, hi) = neighbourhood(polyline, kp.index, half_width);
         let frame = kp.direction_rad;
-        let mut previous = point(lo);
         for d in lo..=hi {
-            let q = point(d);
-            // Fig. 4: segment SP_i from p to the neighbour p_i.
+            // Fig. 4: segment SP_i from p to the neighbour p_i (a zero-length one votes NaN,
+            // which counts nothing).
             if d != 0 {
-                let v = q - p;
-                if v.norm_squared() > 0.0 {
-                    self.vote(sp, angle_diff(v.y.atan2(v.x), frame));
-                }
+                self.vote(sp, angle_diff(spokes.0[(d - spokes.1) as usize], frame));
             }
             // Fig. 5: segment SD_i between consecutive neighbours p_{i-1} -> p_i.
             if d != lo {
-                let v = q - previous;
-                if v.norm_squared() > 0.0 {
-                    self.vote(sd, angle_diff(v.y.atan2(v.x), frame));
-                }
+                let j = wrapped(polyline, kp.index, d);
+                self.vote(
+                    sd,
+                    angle_diff(segment_direction(polyline, segments, j), frame),
+                );
             }
-            previous = q;
         }
         for h in [sp, sd] {
             let total: f64 = h.iter().sum();
@@ -293,15 +305,58 @@ impl CifExtractor {
         if self.config.soft_binning {
             // Bin k is centred at -pi + (k + 1/2) width; split linearly between the two nearest centres.
             let y = x - 0.5;
-            let k0 = y.floor();
-            let frac = y - k0;
-            let k0 = (k0 as i64).rem_euclid(BINS as i64) as usize;
+            // `floor_i64`, not `f64::floor`: the same whole number without a libm call.
+            let k0 = floor_i64(y);
+            let frac = y - k0 as f64;
+            let k0 = k0.rem_euclid(BINS as i64) as usize;
             h[k0] += 1.0 - frac;
             h[(k0 + 1) % BINS] += frac;
         } else {
-            h[(x.floor() as i64).clamp(0, BINS as i64 - 1) as usize] += 1.0;
+            h[floor_i64(x).clamp(0, BINS as i64 - 1) as usize] += 1.0;
         }
     }
+}
+
+/// Marks a segment direction not computed yet (no direction is infinite).
+const NOT_YET: f64 = f64::INFINITY;
+
+/// The neighbours' offsets `[lo, hi]` from point `i` within `half_width`; on a closed polyline at
+/// most `n - 1` distinct neighbours.
+fn neighbourhood(polyline: &Polyline, i: usize, half_width: usize) -> (isize, isize) {
+    let n = polyline.len();
+    if polyline.closed {
+        let w = half_width.min((n - 1) / 2) as isize;
+        (-w, w)
+    } else {
+        (
+            -(half_width.min(i) as isize),
+            half_width.min(n - 1 - i) as isize,
+        )
+    }
+}
+
+/// The index of the point `d` after point `i` (around a closed polyline).
+fn wrapped(polyline: &Polyline, i: usize, d: isize) -> usize {
+    (i as isize + d).rem_euclid(polyline.len() as isize) as usize
+}
+
+/// The direction of a vector [rad], NaN for the zero vector (which votes for nothing).
+fn direction(v: Vector2<f64>) -> f64 {
+    if v.norm_squared() > 0.0 {
+        v.y.atan2(v.x)
+    } else {
+        f64::NAN
+    }
+}
+
+/// The direction of the segment `p_{j-1} -> p_j` (the point before the first is the last, around
+/// a closed polyline), from `segments` once computed.
+fn segment_direction(polyline: &Polyline, segments: &mut [f64], j: usize) -> f64 {
+    if segments[j] == NOT_YET {
+        let before = polyline.points_m[(j + polyline.len() - 1) % polyline.len()];
+        segments[j] = direction(polyline.points_m[j] - before);
+    }
+    segments[j]
 }
 
 #[cfg(test)]
@@ -310,6 +365,7 @@ mod tests {
     use crate::geometry::pose2;
     use crate::keypoints::{KeypointConfig, KeypointDetector};
     use crate::resample::EndKind;
+    use nalgebra::Point2;
 
     fn polyline(points: Vec<Point2<f64>>) -> Polyline {
         let last = points.len() - 1;

@@ -36,7 +36,21 @@ pub fn wrap_angle(angle_rad: f64) -> f64 {
     if !angle_rad.is_finite() {
         return angle_rad;
     }
-    let wrapped = (angle_rad + PI).rem_euclid(2.0 * PI) - PI;
+    // `rem_euclid` (a libm `fmod`) only for angles more than a turn out: within one turn of the
+    // range its value is the shifted angle itself, or that angle less or plus one turn (exact,
+    // as `fmod` is: Sterbenz's lemma for the difference, the same addition for the sum).
+    let shifted = angle_rad + PI;
+    let turn = 2.0 * PI;
+    let reduced = if (0.0..turn).contains(&shifted) {
+        shifted
+    } else if (turn..2.0 * turn).contains(&shifted) {
+        shifted - turn
+    } else if shifted < 0.0 && shifted > -turn {
+        shifted + turn
+    } else {
+        shifted.rem_euclid(turn)
+    };
+    let wrapped = reduced - PI;
     if wrapped <= -PI {
         wrapped + 2.0 * PI
     } else {
@@ -164,6 +178,39 @@ mod tests {
         assert!((wrap_angle(-7.0) - (-7.0 + 2.0 * PI)).abs() < 1e-12);
         assert!((angle_diff(3.1, -3.1) - (6.2 - 2.0 * PI)).abs() < 1e-12);
         assert!(wrap_angle(f64::NAN).is_nan());
+    }
+
+    #[test]
+    fn wrap_angle_is_the_remainder_formula_bit_for_bit() {
+        let reference = |a: f64| {
+            if !a.is_finite() {
+                return a;
+            }
+            let wrapped = (a + PI).rem_euclid(2.0 * PI) - PI;
+            if wrapped <= -PI {
+                wrapped + 2.0 * PI
+            } else {
+                wrapped
+            }
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        let mut angles: Vec<f64> = (0..100_000)
+            .map(|k| {
+                let span = [4.0, 8.0, 13.0, 40.0, 1e6][k % 5];
+                rng.random_range(-span..span)
+            })
+            .collect();
+        // The turns' borders and their neighbours, where the shortcuts start and end.
+        for k in -5..=5 {
+            let border = k as f64 * PI;
+            for x in [border, border - 1e-15, border + 1e-15] {
+                angles.extend([x, x.next_up(), x.next_down()]);
+            }
+        }
+        angles.extend([0.0, -0.0, f64::INFINITY, f64::NEG_INFINITY, 1e300, -1e300]);
+        for a in angles {
+            assert_eq!(wrap_angle(a).to_bits(), reference(a).to_bits(), "{a}");
+        }
     }
 
     #[test]

@@ -1119,7 +1119,9 @@ impl FeatureGrid {
         }
         let r2 = self.cell_m * self.cell_m;
         let (first, last) = ((col - 1).max(0) as usize, (col + 1).min(w - 1) as usize);
-        let mut best: Option<(f64, u32, Point2<f64>)> = None;
+        // The best so far as plain values (no feature yet: `u32::MAX` and a distance just past the
+        // radius), instead of an `Option` tested and copied for every entry.
+        let (mut best_d2, mut best_i, mut best_p) = (f64::INFINITY, u32::MAX, Point2::origin());
         for r in (row - 1).max(0)..=(row + 1).min(h - 1) {
             let row_start = r as usize * self.width;
             let range =
@@ -1127,12 +1129,12 @@ impl FeatureGrid {
             for &(p, i) in &self.entries[range] {
                 let d = p - q;
                 let d2 = d.x * d.x + d.y * d.y;
-                if d2 <= r2 && best.is_none_or(|(b, j, _)| d2 < b || (d2 == b && i < j)) {
-                    best = Some((d2, i, p));
+                if d2 <= r2 && (d2 < best_d2 || (d2 == best_d2 && i < best_i)) {
+                    (best_d2, best_i, best_p) = (d2, i, p);
                 }
             }
         }
-        best.map(|(_, i, p)| (i as usize, p))
+        (best_i != u32::MAX).then_some((best_i as usize, best_p))
     }
 }
 
