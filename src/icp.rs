@@ -1040,17 +1040,22 @@ impl NearestLookup {
 
 /// The map keypoints bucketed in square cells of the feature radius: the nearest within the radius
 /// is in the 3 x 3 cells around a query, a few reads instead of a k-d tree descent per scan keypoint
-/// and iteration (the descent was 5 % of the fast path on Intel).
+/// and iteration (the descent was 5 % of the fast path on Intel). Each cell (and a ring of cells
+/// around the grid) holds the features of its 3 x 3 neighbourhood in one run: one short loop per
+/// query instead of three rows of runs, whose ends the branch predictor missed (under callgrind's
+/// branch simulation, 14 % of the fast path's mispredictions were in the three-row search).
 struct FeatureGrid {
     min_corner: Point2<f64>,
     cell_m: f64,
-    width: usize,
-    height: usize,
-    /// Cell `i` holds `entries[starts[i]..starts[i + 1]]`, in increasing feature index.
+    /// The padded grid: the features' cells and a ring of one cell around them.
+    padded_width: usize,
+    padded_height: usize,
+    /// Padded cell `i` holds `around[starts[i]..starts[i + 1]]`: the features of the (unpadded)
+    /// cells within one cell of it.
     starts: Vec<u32>,
     /// Each feature's position beside its index: a query reads no feature (each one 40 bytes
-    /// elsewhere), and the three cells of a row are one run.
-    entries: Vec<(Point2<f64>, u32)>,
+    /// elsewhere).
+    around: Vec<(Point2<f64>, u32)>,
 }
 
 impl FeatureGrid {
@@ -1058,7 +1063,7 @@ impl FeatureGrid {
     /// in memory (features spread over an absurd extent).
     fn build(features: &[Feature], radius_m: f64) -> Option<Self> {
         if features.is_empty()
-            || features.len() >= u32::MAX as usize
+            || features.len() >= u32::MAX as usize / 9
             || radius_m.is_nan()
             || radius_m <= 0.0
         {
@@ -1078,60 +1083,78 @@ impl FeatureGrid {
         }
         let width = ((hi.x - lo.x) / radius_m) as usize + 1;
         let height = ((hi.y - lo.y) / radius_m) as usize + 1;
-        let cells = width.checked_mul(height).filter(|&n| n < 50_000_000)?;
+        let (padded_width, padded_height) = (width + 2, height + 2);
+        let padded = padded_width
+            .checked_mul(padded_height)
+            .filter(|&n| n < 50_000_000)?;
+        // The padded cell of each feature (never on the ring).
         let cell_of = |p: &Point2<f64>| {
             let col = ((p.x - lo.x) / radius_m) as usize;
             let row = ((p.y - lo.y) / radius_m) as usize;
-            row.min(height - 1) * width + col.min(width - 1)
+            (row.min(height - 1) + 1) * padded_width + col.min(width - 1) + 1
         };
-        let mut starts = vec![0u32; cells + 1];
-        for f in features.iter().filter(finite) {
-            starts[cell_of(&f.position) + 1] += 1;
+        let cells: Vec<(usize, u32)> = features
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| finite(f))
+            .map(|(i, f)| (cell_of(&f.position), i as u32))
+            .collect();
+        // Each feature counts in the nine padded cells around its own.
+        let around_of = |cell: usize| {
+            [cell - padded_width, cell, cell + padded_width]
+                .into_iter()
+                .flat_map(|c| [c - 1, c, c + 1])
+        };
+        let mut starts = vec![0u32; padded + 1];
+        for &(cell, _) in &cells {
+            for c in around_of(cell) {
+                starts[c + 1] += 1;
+            }
         }
         for i in 1..starts.len() {
             starts[i] += starts[i - 1];
         }
         let mut next = starts.clone();
-        let mut entries = vec![(Point2::origin(), 0u32); starts[cells] as usize];
-        for (i, f) in features.iter().enumerate().filter(|(_, f)| finite(f)) {
-            let cell = cell_of(&f.position);
-            entries[next[cell] as usize] = (f.position, i as u32);
-            next[cell] += 1;
+        let mut around = vec![(Point2::origin(), 0u32); starts[padded] as usize];
+        for &(cell, i) in &cells {
+            for c in around_of(cell) {
+                around[next[c] as usize] = (features[i as usize].position, i);
+                next[c] += 1;
+            }
         }
         Some(Self {
             min_corner: lo,
             cell_m: radius_m,
-            width,
-            height,
+            padded_width,
+            padded_height,
             starts,
-            entries,
+            around,
         })
     }
 
     /// The feature nearest to `q` among those within the radius (the lowest index on a tie), and
     /// its position.
     fn nearest_within(&self, q: &Point2<f64>) -> Option<(usize, Point2<f64>)> {
-        let col = floor_i64((q.x - self.min_corner.x) / self.cell_m);
-        let row = floor_i64((q.y - self.min_corner.y) / self.cell_m);
-        let (w, h) = (self.width as i64, self.height as i64);
-        if col < -1 || row < -1 || col > w || row > h {
+        // Columns and rows of the padded grid: the unpadded ones plus one.
+        let col = floor_i64((q.x - self.min_corner.x) / self.cell_m).saturating_add(1);
+        let row = floor_i64((q.y - self.min_corner.y) / self.cell_m).saturating_add(1);
+        if !((0..self.padded_width as i64).contains(&col)
+            && (0..self.padded_height as i64).contains(&row))
+        {
             return None;
         }
+        let cell = row as usize * self.padded_width + col as usize;
         let r2 = self.cell_m * self.cell_m;
-        let (first, last) = ((col - 1).max(0) as usize, (col + 1).min(w - 1) as usize);
-        // The best so far as plain values (no feature yet: `u32::MAX` and a distance just past the
-        // radius), instead of an `Option` tested and copied for every entry.
+        // The best so far as plain values (no feature yet: `u32::MAX`), instead of an `Option`
+        // tested and copied for every entry. The lowest index wins a tie, so the order of the
+        // run does not matter.
         let (mut best_d2, mut best_i, mut best_p) = (f64::INFINITY, u32::MAX, Point2::origin());
-        for r in (row - 1).max(0)..=(row + 1).min(h - 1) {
-            let row_start = r as usize * self.width;
-            let range =
-                self.starts[row_start + first] as usize..self.starts[row_start + last + 1] as usize;
-            for &(p, i) in &self.entries[range] {
-                let d = p - q;
-                let d2 = d.x * d.x + d.y * d.y;
-                if d2 <= r2 && (d2 < best_d2 || (d2 == best_d2 && i < best_i)) {
-                    (best_d2, best_i, best_p) = (d2, i, p);
-                }
+        let run = self.starts[cell] as usize..self.starts[cell + 1] as usize;
+        for &(p, i) in &self.around[run] {
+            let d = p - q;
+            let d2 = d.x * d.x + d.y * d.y;
+            if d2 <= r2 && (d2 < best_d2 || (d2 == best_d2 && i < best_i)) {
+                (best_d2, best_i, best_p) = (d2, i, p);
             }
         }
         (best_i != u32::MAX).then_some((best_i as usize, best_p))
