@@ -24,11 +24,9 @@ pub fn heading(pose: &Pose2) -> f64 {
 #[inline]
 pub fn floor_i64(x: f64) -> i64 {
     let truncated = x as i64;
-    if (truncated as f64) > x {
-        truncated.saturating_sub(1)
-    } else {
-        truncated
-    }
+    // Without a branch: the sign of `x` is often a coin toss (cell coordinates of a map whose
+    // origin is inside it).
+    truncated.saturating_sub(i64::from((truncated as f64) > x))
 }
 
 /// Wraps an angle to (-pi, pi] [rad]; non-finite input stays non-finite.

@@ -508,9 +508,10 @@ impl PairIndex {
                             self.starts[first + from] as usize,
                             self.starts[first + to] as usize,
                         );
-                        if range.0 < range.1 {
-                            ranges.push(range);
-                        }
+                        // Kept only when not empty, without a branch: whether a bucket is
+                        // empty is a coin toss.
+                        ranges.push(range);
+                        ranges.truncate(ranges.len() - usize::from(range.0 >= range.1));
                     }
                 }
             }
