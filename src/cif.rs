@@ -363,7 +363,7 @@ fn segment_direction(polyline: &Polyline, segments: &mut [f64], j: usize) -> f64
 mod tests {
     use super::*;
     use crate::geometry::pose2;
-    use crate::keypoints::{KeypointConfig, KeypointDetector};
+    use crate::keypoints::{KeypointConfig, KeypointDetector, KeypointKind};
     use crate::resample::EndKind;
     use nalgebra::Point2;
 
@@ -475,6 +475,98 @@ mod tests {
         let a = histograms();
         let a32 = a.map(|v| v as f32);
         assert!((histogram_intersection_f32(&a32, &a32) - 1.0).abs() < 1e-6);
+    }
+
+    /// The descriptor as first written: every direction computed where it is voted.
+    fn reference_descriptor(c: &CifExtractor, polyline: &Polyline, kp: &Keypoint) -> Descriptor {
+        let mut histograms = [0.0; DESCRIPTOR_LEN];
+        let m = c.config.neighbourhood_points;
+        for (scale, half_width) in [m, 2 * m].into_iter().enumerate() {
+            let (sp, sd) = histograms[scale * 2 * BINS..(scale + 1) * 2 * BINS].split_at_mut(BINS);
+            let (n, i) = (polyline.len(), kp.index);
+            let p = polyline.points_m[i];
+            let (lo, hi) = if polyline.closed {
+                let w = half_width.min((n - 1) / 2) as isize;
+                (-w, w)
+            } else {
+                (
+                    -(half_width.min(i) as isize),
+                    half_width.min(n - 1 - i) as isize,
+                )
+            };
+            let point =
+                |d: isize| polyline.points_m[(i as isize + d).rem_euclid(n as isize) as usize];
+            let mut previous = point(lo);
+            for d in lo..=hi {
+                let q = point(d);
+                for (h, v, counts) in [(&mut *sp, q - p, d != 0), (&mut *sd, q - previous, d != lo)]
+                {
+                    if counts && v.norm_squared() > 0.0 {
+                        c.vote(h, angle_diff(v.y.atan2(v.x), kp.direction_rad));
+                    }
+                }
+                previous = q;
+            }
+            for h in [sp, sd] {
+                let total: f64 = h.iter().sum();
+                if total > 0.0 {
+                    h.iter_mut().for_each(|x| *x /= total);
+                }
+            }
+        }
+        Descriptor {
+            keypoint: *kp,
+            histograms,
+        }
+    }
+
+    #[test]
+    fn shared_directions_give_the_descriptors_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for closed in [false, true] {
+            for n in [1, 2, 5, 30, 41, 90] {
+                // A wobbly line with repeated points (zero-length segments vote for nothing).
+                let mut points: Vec<Point2<f64>> = (0..n)
+                    .map(|k| Point2::new(k as f64 * 0.1, rng.random_range(-0.05..0.05)))
+                    .collect();
+                if n > 3 {
+                    points[2] = points[1];
+                }
+                let polylines = [Polyline {
+                    closed,
+                    ..polyline(points)
+                }];
+                let keypoints: Vec<Keypoint> = (0..n)
+                    .map(|index| Keypoint {
+                        position_m: polylines[0].points_m[index],
+                        direction_rad: rng.random_range(-PI..PI),
+                        turn_rad: 0.0,
+                        kind: KeypointKind::Corner,
+                        polyline: 0,
+                        index,
+                    })
+                    .collect();
+                for soft_binning in [true, false] {
+                    let c = CifExtractor::new(CifConfig {
+                        soft_binning,
+                        ..CifConfig::default()
+                    })
+                    .unwrap();
+                    let described = c.describe(&polylines, &keypoints);
+                    assert_eq!(described.len(), keypoints.len());
+                    for (d, kp) in described.iter().zip(&keypoints) {
+                        let expected = reference_descriptor(&c, &polylines[0], kp);
+                        assert_eq!(
+                            d.histograms.map(f64::to_bits),
+                            expected.histograms.map(f64::to_bits),
+                            "closed {closed} n {n} at {}",
+                            kp.index
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
