@@ -117,7 +117,7 @@ pub fn histogram_intersection(a: &[f64; DESCRIPTOR_LEN], b: &[f64; DESCRIPTOR_LE
 /// tens of thousands of keypoint pairs per scan, and the map side's histograms in `f32` take half
 /// the memory reads. Within 1e-6 of the double-precision value. On x86-64 the eight lanes are two
 /// SSE registers (`minps`): `f32::min`'s rule for NaN kept it scalar, 131 instructions a call
-/// against about 50. The value is that of [`histogram_intersection_f32_scalar`], bit for bit, for
+/// against about 54. The value is that of [`histogram_intersection_f32_scalar`], bit for bit, for
 /// histograms without NaN (a descriptor's bins are counts over their sum, or 0).
 pub fn histogram_intersection_f32(a: &[f32; DESCRIPTOR_LEN], b: &[f32; DESCRIPTOR_LEN]) -> f64 {
     #[cfg(target_arch = "x86_64")]
@@ -224,7 +224,7 @@ impl CifExtractor {
             .collect()
     }
 
-    /// `segments`: the polyline's segment directions so far (see [`segment_direction`]);
+    /// `segments`: the polyline's segment directions so far (see [`Directions::segment`]);
     /// `spokes`: working memory.
     fn describe_one(
         &self,
@@ -243,10 +243,15 @@ impl CifExtractor {
         spokes.extend(
             (lo..=hi).map(|d| direction(polyline.points_m[wrapped(polyline, kp.index, d)] - p)),
         );
+        let mut directions = Directions {
+            spokes,
+            first_spoke: lo,
+            segments,
+        };
         for (scale, half_width) in [m, 2 * m].into_iter().enumerate() {
             let (sp, rest) =
                 histograms[scale * 2 * BINS..(scale + 1) * 2 * BINS].split_at_mut(BINS);
-            self.fill(polyline, kp, half_width, (spokes, lo), segments, sp, rest);
+            self.fill(polyline, kp, half_width, &mut directions, sp, rest);
         }
         Descriptor {
             keypoint: *kp,
@@ -254,19 +259,13 @@ impl CifExtractor {
         }
     }
 
-    /// Fills `H_SP` and `H_SD` of one scale, then normalises each to sum 1. `spokes` holds the
-    /// directions from the keypoint to its neighbours from offset `spokes.1` on.
-    #[allow(
-        clippy::too_many_arguments,
-        reason = "the keypoint's shared directions, passed down"
-    )]
+    /// Fills `H_SP` and `H_SD` of one scale, then normalises each to sum 1.
     fn fill(
         &self,
         polyline: &Polyline,
         kp: &Keypoint,
         half_width: usize,
-        spokes: (&[f64], isize),
-        segments: &mut [f64],
+        directions: &mut Directions,
         sp: &mut [f64],
         sd: &mut [f64],
     ) {
@@ -276,15 +275,12 @@ impl CifExtractor {
             // Fig. 4: segment SP_i from p to the neighbour p_i (a zero-length one votes NaN,
             // which counts nothing).
             if d != 0 {
-                self.vote(sp, angle_diff(spokes.0[(d - spokes.1) as usize], frame));
+                self.vote(sp, angle_diff(directions.spoke(d), frame));
             }
             // Fig. 5: segment SD_i between consecutive neighbours p_{i-1} -> p_i.
             if d != lo {
                 let j = wrapped(polyline, kp.index, d);
-                self.vote(
-                    sd,
-                    angle_diff(segment_direction(polyline, segments, j), frame),
-                );
+                self.vote(sd, angle_diff(directions.segment(polyline, j), frame));
             }
         }
         for h in [sp, sd] {
@@ -349,14 +345,31 @@ fn direction(v: Vector2<f64>) -> f64 {
     }
 }
 
-/// The direction of the segment `p_{j-1} -> p_j` (the point before the first is the last, around
-/// a closed polyline), from `segments` once computed.
-fn segment_direction(polyline: &Polyline, segments: &mut [f64], j: usize) -> f64 {
-    if segments[j] == NOT_YET {
-        let before = polyline.points_m[(j + polyline.len() - 1) % polyline.len()];
-        segments[j] = direction(polyline.points_m[j] - before);
+/// The directions one keypoint's descriptor votes, each computed once for both scales.
+struct Directions<'a> {
+    /// From the keypoint to its neighbours at offsets `first_spoke..`.
+    spokes: &'a [f64],
+    first_spoke: isize,
+    /// The polyline's segment directions so far, shared with its other keypoints (`NOT_YET`
+    /// until needed).
+    segments: &'a mut [f64],
+}
+
+impl Directions<'_> {
+    /// The direction from the keypoint to its neighbour at offset `d`.
+    fn spoke(&self, d: isize) -> f64 {
+        self.spokes[(d - self.first_spoke) as usize]
     }
-    segments[j]
+
+    /// The direction of the segment `p_{j-1} -> p_j` (the point before the first is the last,
+    /// around a closed polyline), computed the first time it is asked for.
+    fn segment(&mut self, polyline: &Polyline, j: usize) -> f64 {
+        if self.segments[j] == NOT_YET {
+            let before = polyline.points_m[(j + polyline.len() - 1) % polyline.len()];
+            self.segments[j] = direction(polyline.points_m[j] - before);
+        }
+        self.segments[j]
+    }
 }
 
 #[cfg(test)]

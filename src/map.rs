@@ -343,9 +343,9 @@ impl DistanceField {
 #[inline]
 fn axis_cell(x: f64, resolution: f64, inverse: f64, count: usize) -> Option<usize> {
     let product = x * inverse;
-    // Truncated through `i64`, whose conversions each way are one instruction (`usize`'s were a
-    // dozen, on every endpoint and tracing step). A negative product has a negative or zero
-    // fraction, which the test below refuses, as it refused `usize`'s zero.
+    // Truncated through `i64`: its saturating conversion is about 5 instructions and the way back
+    // one, where `usize`'s were a dozen, on every endpoint and tracing step. A negative product
+    // has a negative or zero fraction, which the test below refuses, as it refused `usize`'s zero.
     let whole = product as i64;
     let fraction = product - whole as f64;
     if (1e-6..=1.0 - 1e-6).contains(&fraction) && (whole as u64) < count.min(1 << 30) as u64 {

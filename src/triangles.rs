@@ -1341,7 +1341,7 @@ impl<'a> SimilarityMemo<'a> {
     fn get(&mut self, s: usize, m: usize) -> f64 {
         if self.block_of[m] == u32::MAX {
             self.block_of[m] = (self.values.len() / self.columns) as u32;
-            // `resize` took about 140 instructions a block; this is a plain loop of stores.
+            // A plain loop of stores (`resize`'s general path: 0.998x the fast path's instructions).
             self.values
                 .extend(std::iter::repeat_n(f32::NAN, self.columns));
         }
