@@ -165,6 +165,78 @@ pub fn histogram_intersection_f32_scalar(
     f64::from(sum) / 4.0
 }
 
+/// A descriptor's histograms rounded up to 255ths, one byte each: [`Signature::intersection_bound`]
+/// bounds [`histogram_intersection_f32`] from above from 32 bytes instead of 128 (the fast path
+/// reads a map keypoint's histograms only for the matches the bound cannot rule out).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(align(32))]
+pub struct Signature(pub [u8; DESCRIPTOR_LEN]);
+
+impl Signature {
+    /// The signature of single-precision histograms; `None` when a value lies outside `[0, 1]`
+    /// (a CIF descriptor's never do). NaN takes 255: an intersection's minimum with NaN is the
+    /// other value (or NaN), which 255 bounds.
+    pub fn of(histograms: &[f32; DESCRIPTOR_LEN]) -> Option<Self> {
+        let mut bytes = [0u8; DESCRIPTOR_LEN];
+        for (byte, &v) in bytes.iter_mut().zip(histograms) {
+            if v.is_nan() {
+                *byte = u8::MAX;
+                continue;
+            }
+            if !(0.0..=1.0).contains(&v) {
+                return None;
+            }
+            // `255 v` is exact in double precision, so its ceiling is at least it.
+            *byte = (f64::from(v) * 255.0).ceil() as u8;
+        }
+        Some(Self(bytes))
+    }
+
+    /// At least [`histogram_intersection_f32`] of the histograms the two signatures were made
+    /// of: each byte is at least 255 times its value, so the bytes' minima sum to at least 255
+    /// times the values' minima. It exceeds the intersection by at most 32 / 1020 (about 0.03).
+    pub fn intersection_bound(&self, other: &Self) -> f64 {
+        f64::from(signature_min_sum(&self.0, &other.0)) / (255.0 * 4.0) + SIGNATURE_SLACK
+    }
+}
+
+/// More than the rounding of [`histogram_intersection_f32`]'s single-precision sums (32 terms of
+/// at most 1: under 1e-5 in all), so that a bound is never below the rounded intersection.
+const SIGNATURE_SLACK: f64 = 1e-5;
+
+/// `sum_k min(a_k, b_k)`: on x86-64 two `pminub` and two `psadbw` (against zero, which sums
+/// bytes), about a dozen instructions where the byte-widening loop took 40.
+fn signature_min_sum(a: &[u8; DESCRIPTOR_LEN], b: &[u8; DESCRIPTOR_LEN]) -> u32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{
+            __m128i, _mm_add_epi64, _mm_cvtsi128_si64, _mm_loadu_si128, _mm_min_epu8, _mm_sad_epu8,
+            _mm_setzero_si128, _mm_unpackhi_epi64,
+        };
+        // SAFETY: SSE2 is part of every x86-64 target; each load reads 16 bytes of a 32-byte
+        // array (offsets 0 and 16), unaligned loads.
+        unsafe {
+            let (a, b) = (a.as_ptr() as *const __m128i, b.as_ptr() as *const __m128i);
+            let zero = _mm_setzero_si128();
+            let low = _mm_sad_epu8(_mm_min_epu8(_mm_loadu_si128(a), _mm_loadu_si128(b)), zero);
+            let high = _mm_sad_epu8(
+                _mm_min_epu8(_mm_loadu_si128(a.add(1)), _mm_loadu_si128(b.add(1))),
+                zero,
+            );
+            let sums = _mm_add_epi64(low, high);
+            (_mm_cvtsi128_si64(sums) + _mm_cvtsi128_si64(_mm_unpackhi_epi64(sums, sums))) as u32
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    signature_min_sum_scalar(a, b)
+}
+
+/// [`signature_min_sum`] in plain Rust.
+#[cfg_attr(all(target_arch = "x86_64", not(test)), allow(dead_code))]
+fn signature_min_sum_scalar(a: &[u8; DESCRIPTOR_LEN], b: &[u8; DESCRIPTOR_LEN]) -> u32 {
+    a.iter().zip(b).map(|(&x, &y)| u32::from(x.min(y))).sum()
+}
+
 /// Squared Euclidean distance `C = sum_k (a_k - b_k)^2` [-] (paper, Sec. 3.5), in `[0, 8]`.
 pub fn squared_distance(a: &[f64; DESCRIPTOR_LEN], b: &[f64; DESCRIPTOR_LEN]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
@@ -610,6 +682,55 @@ mod tests {
             histogram_intersection_f32(&zeros, &zeros).to_bits(),
             0.0f64.to_bits()
         );
+    }
+
+    #[test]
+    fn signature_bounds_hold_the_intersection_from_above_and_closely() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        // Histograms of mass 1 (as a descriptor's), some bins empty, some values on 255ths.
+        let mut histograms = || -> [f32; DESCRIPTOR_LEN] {
+            let mut h: [f32; DESCRIPTOR_LEN] =
+                std::array::from_fn(|_| match rng.random_range(0..4) {
+                    0 => 0.0,
+                    1 => rng.random_range(0..=255) as f32 / 255.0,
+                    _ => rng.random_range(0.0..1.0),
+                });
+            for block in h.chunks_mut(BINS) {
+                let sum: f32 = block.iter().sum();
+                if sum > 0.0 {
+                    block.iter_mut().for_each(|v| *v /= sum);
+                }
+            }
+            h
+        };
+        let mut worst = 0.0f64;
+        for _ in 0..20_000 {
+            let (a, b) = (histograms(), histograms());
+            let (sa, sb) = (Signature::of(&a).unwrap(), Signature::of(&b).unwrap());
+            assert_eq!(
+                signature_min_sum(&sa.0, &sb.0),
+                signature_min_sum_scalar(&sa.0, &sb.0)
+            );
+            let exact = histogram_intersection_f32(&a, &b);
+            let bound = sa.intersection_bound(&sb);
+            assert!(bound >= exact, "{bound} < {exact}: {a:?} {b:?}");
+            worst = worst.max(bound - exact);
+        }
+        // Rounding each value up gains at most a 255th per bin.
+        assert!(worst <= 32.0 / 1020.0 + 1e-5, "{worst}");
+    }
+
+    #[test]
+    fn a_signature_needs_values_in_the_unit_interval() {
+        let mut h = [0.25f32; DESCRIPTOR_LEN];
+        assert_eq!(Signature::of(&h).unwrap().0, [64; DESCRIPTOR_LEN]);
+        h[3] = f32::NAN;
+        assert_eq!(Signature::of(&h).unwrap().0[3], u8::MAX);
+        h[5] = 1.5;
+        assert!(Signature::of(&h).is_none());
+        h[5] = -0.1;
+        assert!(Signature::of(&h).is_none());
     }
 
     #[test]

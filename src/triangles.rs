@@ -31,7 +31,7 @@
 //! Hypotheses that agree within `cluster_distance_m` / `cluster_angle_rad` are merged; each keeps its best
 //! member and counts the votes.
 
-use crate::cif::{histogram_intersection_f32, CifExtractor, Descriptor, DESCRIPTOR_LEN};
+use crate::cif::{histogram_intersection_f32, CifExtractor, Descriptor, Signature, DESCRIPTOR_LEN};
 use crate::error::ConfigError;
 use crate::geometry::{
     angle_distance, fit_rigid_pair, fit_rigid_weighted, floor_i64, wrap_angle, Pose2,
@@ -567,7 +567,9 @@ pub struct HypothesisStats {
     pub scan_pairs: usize,
     /// Map entries inspected in the tolerance windows.
     pub lookups: usize,
-    /// Matches that passed sides, directions and the heading prior (each gives one proposal).
+    /// Matches that passed sides, directions and the heading prior (each gives one proposal). A
+    /// pair match scored lazily counts when its bound reaches `min_pair_score` (with the default
+    /// 0, every one does, as when all were scored at once).
     pub candidates: usize,
     /// Matches that passed sides and directions but whose heading the prior rules out (of the map
     /// pairs read: a pair bucket whose headings the prior rules out as a whole is not read).
@@ -629,6 +631,9 @@ pub struct MapFeatures {
     /// the cases' queries; hypotheses 0.88x (ACES) and 0.97x (Intel) over three alternating runs,
     /// 2026-12-18.
     histograms32: Vec<[f32; DESCRIPTOR_LEN]>,
+    /// Each keypoint's [`Signature`], for the pair matches' cheap upper bounds; `None` when a
+    /// keypoint has none (histograms outside `[0, 1]`, which no CIF descriptor has).
+    signatures: Option<Vec<Signature>>,
     /// The keypoints' positions, beside them: a match's fit reads these 16 bytes (the whole array
     /// stays in cache) instead of a line of each 300-byte keypoint.
     positions: Vec<Point2<f64>>,
@@ -832,9 +837,11 @@ impl MapFeatures {
             .iter()
             .map(|k| k.histograms.map(|v| v as f32))
             .collect();
+        let signatures: Option<Vec<Signature>> = histograms32.iter().map(Signature::of).collect();
         let positions: Vec<Point2<f64>> = keypoints.iter().map(|k| k.position_m).collect();
         let memory_bytes = keypoints.capacity() * std::mem::size_of::<MapKeypoint>()
             + histograms32.capacity() * std::mem::size_of::<[f32; DESCRIPTOR_LEN]>()
+            + signatures.as_ref().map_or(0, Vec::capacity) * std::mem::size_of::<Signature>()
             + positions.capacity() * std::mem::size_of::<Point2<f64>>()
             + triangles.capacity() * std::mem::size_of::<MapTriangle>()
             + pairs.pairs.capacity() * std::mem::size_of::<MapPair>()
@@ -858,6 +865,7 @@ impl MapFeatures {
             runs,
             pairs,
             histograms32,
+            signatures,
             positions,
             stats,
         }
@@ -957,7 +965,12 @@ impl MapFeatures {
         let tol = c.side_tolerance_m;
         let dtol = c.direction_tolerance_rad;
         let mut proposals = Proposals::new(c.min_founding_score);
-        let mut similarity = SimilarityMemo::new(scan_descriptors, &used, &self.histograms32);
+        let mut similarity = SimilarityMemo::new(
+            scan_descriptors,
+            &used,
+            &self.histograms32,
+            self.signatures.as_deref(),
+        );
 
         if c.use_triangles {
             // The look-ups' runs and passing triangles, reused across the scan's triangles.
@@ -1023,6 +1036,31 @@ impl MapFeatures {
                                 return;
                             }
                             let m = pair.ends.map(|e| e as usize);
+                            // A match whose bound is under `min_founding_score` can only join a
+                            // cluster: it is scored when the clustering finds it near one (most
+                            // are near none, and their descriptors are never read).
+                            let bound = 0.5
+                                * (similarity.upper_bound(s, m[0])
+                                    + similarity.upper_bound(t, m[1]));
+                            if bound < c.min_pair_score {
+                                return;
+                            }
+                            if bound < c.min_founding_score {
+                                let Some(map_from_laser) = fit_rigid_pair(
+                                    &[point(s), point(t)],
+                                    &[self.positions[m[0]], self.positions[m[1]]],
+                                ) else {
+                                    return;
+                                };
+                                stats.candidates += 1;
+                                proposals.joiners.push(Joiner {
+                                    translation: map_from_laser.translation.vector,
+                                    rotation: map_from_laser.rotation,
+                                    score: f64::NAN,
+                                    pair: [(s, m[0]), (t, m[1])].map(|(a, b)| (a as u32, b as u32)),
+                                });
+                                return;
+                            }
                             // Sec. 3.3: the descriptors decide how much a geometric match is worth.
                             let score = 0.5 * (similarity.get(s, m[0]) + similarity.get(t, m[1]));
                             if score < c.min_pair_score {
@@ -1050,7 +1088,13 @@ impl MapFeatures {
             }
         }
 
-        let (hypotheses, clusters) = cluster(proposals, c, c.max_hypotheses);
+        // A lazily scored pair match's score, as the look-up would have computed it.
+        let joiner_score = |j: &Joiner| {
+            let [(s, m0), (t, m1)] = j.pair.map(|(a, b)| (a as usize, b as usize));
+            let score = 0.5 * (similarity.get(s, m0) + similarity.get(t, m1));
+            (score >= c.min_pair_score).then_some(score)
+        };
+        let (hypotheses, clusters) = cluster(proposals, c, c.max_hypotheses, joiner_score);
         stats.clusters = clusters;
         stats.kept = hypotheses.len();
         stats.time_s = start.elapsed().as_secs_f64();
@@ -1304,6 +1348,8 @@ struct SimilarityMemo<'a> {
     /// The scan's histograms in single precision, by descriptor index.
     scan32: Vec<[f32; DESCRIPTOR_LEN]>,
     map: &'a [[f32; DESCRIPTOR_LEN]],
+    /// The [`Signature`]s of both sides, for [`SimilarityMemo::upper_bound`] (`None`: no bounds).
+    signatures: Option<(Vec<Signature>, &'a [Signature])>,
     /// Column of each scan descriptor in a block of `values` (`u32::MAX` for one not used).
     column_of: Vec<u32>,
     columns: usize,
@@ -1317,23 +1363,43 @@ struct SimilarityMemo<'a> {
 }
 
 impl<'a> SimilarityMemo<'a> {
-    fn new(scan: &'a [Descriptor], used: &[usize], map: &'a [[f32; DESCRIPTOR_LEN]]) -> Self {
+    fn new(
+        scan: &'a [Descriptor],
+        used: &[usize],
+        map: &'a [[f32; DESCRIPTOR_LEN]],
+        map_signatures: Option<&'a [Signature]>,
+    ) -> Self {
+        let scan32: Vec<[f32; DESCRIPTOR_LEN]> = scan
+            .iter()
+            .map(|d| d.histograms.map(|v| v as f32))
+            .collect();
         let mut column_of = vec![u32::MAX; scan.len()];
         for (column, &s) in used.iter().enumerate() {
             column_of[s] = column as u32;
         }
         Self {
             scan,
-            scan32: scan
+            signatures: scan32
                 .iter()
-                .map(|d| d.histograms.map(|v| v as f32))
-                .collect(),
+                .map(Signature::of)
+                .collect::<Option<Vec<_>>>()
+                .zip(map_signatures),
+            scan32,
             map,
             column_of,
             columns: used.len(),
             block_of: vec![u32::MAX; map.len()],
             // Room for the keypoints a scan typically touches (1300 on Intel, 3200 on ACES).
             values: Vec::with_capacity(used.len() * map.len().min(1 << 12)),
+        }
+    }
+
+    /// At least [`SimilarityMemo::get`] of `s` and `m`, from their signatures alone (no memory of
+    /// the memo or of the 128-byte histograms read).
+    fn upper_bound(&self, s: usize, m: usize) -> f64 {
+        match &self.signatures {
+            Some((scan, map)) => scan[s].intersection_bound(&map[m]),
+            None => f64::INFINITY,
         }
     }
 
@@ -1385,6 +1451,7 @@ impl Proposals {
                 translation: p.map_from_laser.translation.vector,
                 rotation: p.map_from_laser.rotation,
                 score: p.score,
+                pair: [(u32::MAX, u32::MAX); 2],
             });
         }
     }
@@ -1395,7 +1462,10 @@ impl Proposals {
 struct Joiner {
     translation: Vector2<f64>,
     rotation: UnitComplex<f64>,
+    /// NaN until scored: a pair match whose bound ruled out founding is scored only when it is
+    /// near a cluster (from `pair`, its scan and map keypoints).
     score: f64,
+    pair: [(u32, u32); 2],
 }
 
 /// One matched triangle or pair before clustering.
@@ -1600,7 +1670,12 @@ impl ClusterCells {
 /// mostly in memory reads of proposals, cells and clusters; with founders from 0.6 up, 0.45x that. A dense array of cells over the proposals' extent instead of the hash map,
 /// with the loop reading the proposals in sorted order instead of gathering them first, gave the
 /// same hypotheses at 1.0-1.05x the hypothesis time over three alternating runs.
-fn cluster(proposals: Proposals, c: &TriangleConfig, max: usize) -> (Vec<Hypothesis>, usize) {
+fn cluster(
+    proposals: Proposals,
+    c: &TriangleConfig,
+    max: usize,
+    mut joiner_score: impl FnMut(&Joiner) -> Option<f64>,
+) -> (Vec<Hypothesis>, usize) {
     // Order: score descending, then translation x, y and the correspondences. The key orders distinct
     // proposals totally (equal keys mean equal correspondences, hence the same fit), so an unstable
     // sort gives the stable sort's order. The sort moves 32-byte keys (`f64::total_cmp`'s integer
@@ -1722,10 +1797,21 @@ fn cluster(proposals: Proposals, c: &TriangleConfig, max: usize) -> (Vec<Hypothe
         if !near.contains(cell) {
             continue;
         }
-        if let Some(h) = find(&grid, &tallies, cell, &p.translation, &p.rotation) {
-            tallies[h].votes += 1;
-            tallies[h].support += p.score;
-        }
+        let Some(h) = find(&grid, &tallies, cell, &p.translation, &p.rotation) else {
+            continue;
+        };
+        // A lazy joiner's score: NaN never joins (nor did it as a proposal), nor does a score
+        // under `min_pair_score` (never proposed).
+        let score = if p.score.is_nan() {
+            match joiner_score(p) {
+                Some(score) if !score.is_nan() => score,
+                _ => continue,
+            }
+        } else {
+            p.score
+        };
+        tallies[h].votes += 1;
+        tallies[h].support += score;
     }
     // Ranking by support: a pose that many independent triangles and pairs agree on beats one lucky match.
     // On Intel, ranking by support puts a correct pose first for 75.7 % of the localizable queries, by the
@@ -2235,6 +2321,45 @@ mod tests {
             ClusterCells::over(&far, 2),
             ClusterCells::Sparse(_)
         ));
+    }
+
+    /// On the shipped Intel map and queries: the pair matches scored lazily (see
+    /// [`Signature`]) give the hypotheses of matches all scored as they are found, bit for bit
+    /// (their supports are sums in the same order).
+    #[test]
+    fn signature_bounds_change_no_hypothesis() {
+        use crate::keypoints::{KeypointConfig, KeypointDetector};
+        use crate::resample::{ResampleConfig, Resampler};
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let grid = crate::io::map_server::read_map(&root.join("maps/intel.yaml"))
+            .unwrap()
+            .grid;
+        let resampler = Resampler::new(ResampleConfig::default()).unwrap();
+        let detector = KeypointDetector::new(KeypointConfig::default()).unwrap();
+        let extractor = CifExtractor::new(crate::cif::CifConfig::default()).unwrap();
+        let config = TriangleConfig::default();
+        let bounded =
+            MapFeatures::build(&grid, &resampler, &detector, &extractor, &config).unwrap();
+        assert!(bounded.signatures.is_some());
+        let unbounded = MapFeatures {
+            signatures: None,
+            ..bounded.clone()
+        };
+        let mut hypotheses = 0;
+        let scans = crate::io::carmen::open_laser_scans(&root.join("scans/intel-queries.clf"))
+            .unwrap()
+            .step_by(3);
+        for record in scans {
+            let scan = record.unwrap().scan.with_canonical_angles();
+            let polylines = resampler.resample(&scan);
+            let descriptors = extractor.describe(&polylines, &detector.detect(&polylines));
+            let (lazy, lazy_stats) = bounded.hypotheses_with_stats(&descriptors);
+            let (eager, eager_stats) = unbounded.hypotheses_with_stats(&descriptors);
+            assert_eq!(lazy, eager);
+            assert_eq!(lazy_stats.candidates, eager_stats.candidates);
+            hypotheses += lazy.len();
+        }
+        assert!(hypotheses > 100, "{hypotheses}");
     }
 
     #[test]
