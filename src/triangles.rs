@@ -1045,13 +1045,16 @@ impl MapFeatures {
                             if bound < c.min_pair_score {
                                 return;
                             }
+                            // No direction check after the fit: with two points its rotation is the
+                            // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
+                            // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
+                            let Some(map_from_laser) = fit_rigid_pair(
+                                &[point(s), point(t)],
+                                &[self.positions[m[0]], self.positions[m[1]]],
+                            ) else {
+                                return;
+                            };
                             if bound < c.min_founding_score {
-                                let Some(map_from_laser) = fit_rigid_pair(
-                                    &[point(s), point(t)],
-                                    &[self.positions[m[0]], self.positions[m[1]]],
-                                ) else {
-                                    return;
-                                };
                                 stats.candidates += 1;
                                 proposals.joiners.push(Joiner {
                                     translation: map_from_laser.translation.vector,
@@ -1066,15 +1069,6 @@ impl MapFeatures {
                             if score < c.min_pair_score {
                                 return;
                             }
-                            // No direction check after the fit: with two points its rotation is the
-                            // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
-                            // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
-                            let Some(map_from_laser) = fit_rigid_pair(
-                                &[point(s), point(t)],
-                                &[self.positions[m[0]], self.positions[m[1]]],
-                            ) else {
-                                return;
-                            };
                             stats.candidates += 1;
                             proposals.push(Proposal {
                                 map_from_laser,
