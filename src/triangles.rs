@@ -456,28 +456,68 @@ impl PairIndex {
     }
 
     /// Every pair whose bucket can hold a pair within the index's tolerances (the distance cell
-    /// and the direction tolerance it was built with) of `(distance, rel_a, rel_b)` and whose
-    /// base bin is in `bases` (`bases[k]`: bin `k` may hold an allowed heading); the caller
-    /// applies the exact tests. `ranges` is scratch space, reused across calls.
+    /// and the direction tolerance it was built with) of the look-up and whose base bin is in its
+    /// `bases` (`bases[k]`: bin `k` may hold an allowed heading); the caller applies the exact
+    /// tests. `ranges` is scratch space, reused across calls.
+    #[cfg(test)]
     fn near(
         &self,
-        distance_m: f64,
-        relative_rad: [f64; 2],
-        bases: &[bool; BASE_BINS],
+        lookup: &PairLookup,
         ranges: &mut Vec<(usize, usize)>,
-        mut visit: impl FnMut(&MapPair),
+        visit: impl FnMut(&MapPair),
     ) {
-        if self.pairs.is_empty() {
-            return;
-        }
+        self.ranges_near(lookup, ranges);
+        self.visit(ranges, visit);
+    }
+
+    /// The first bucket of each `(distance cell, direction bin, direction bin)` group a look-up
+    /// reads, in the order it reads them.
+    fn for_each_group(&self, lookup: &PairLookup, mut group: impl FnMut(usize)) {
         let (distance_tolerance_m, direction_tolerance_rad) =
             (self.distance_cell_m, self.direction_tolerance_rad);
+        let distance_m = lookup.distance_m;
         let lo =
             quantise(distance_m - distance_tolerance_m, self.distance_cell_m) - self.first_cell;
         let hi =
             quantise(distance_m + distance_tolerance_m, self.distance_cell_m) - self.first_cell;
         let (lo, hi) = (lo.max(0), hi.min(self.cells as i32 - 1));
+        for cell in lo..=hi {
+            for a in self
+                .bins
+                .near(lookup.relative_rad[0], direction_tolerance_rad)
+            {
+                for b in self
+                    .bins
+                    .near(lookup.relative_rad[1], direction_tolerance_rad)
+                {
+                    group(self.bucket(cell as usize, a, b));
+                }
+            }
+        }
+    }
+
+    /// Asks the processor for the bucket starts [`PairIndex::ranges_near`] will read for this
+    /// look-up, without waiting for them (each group's `BASE_BINS + 1` starts span at most two
+    /// cache lines).
+    fn prefetch_starts(&self, lookup: &PairLookup) {
+        if self.pairs.is_empty() {
+            return;
+        }
+        self.for_each_group(lookup, |first| {
+            prefetch(&self.starts[first]);
+            prefetch(&self.starts[first + BASE_BINS]);
+        });
+    }
+
+    /// The non-empty index ranges of the pairs a look-up visits, in order, into `ranges` (cleared
+    /// first), and a prefetch of each range's first record.
+    fn ranges_near(&self, lookup: &PairLookup, ranges: &mut Vec<(usize, usize)>) {
+        ranges.clear();
+        if self.pairs.is_empty() {
+            return;
+        }
         // Runs of allowed base bins are contiguous in `pairs`.
+        let bases = &lookup.bases;
         let mut runs = [(0usize, 0usize); BASE_BINS / 2 + 1];
         let mut run_count = 0;
         let mut k = 0;
@@ -494,36 +534,54 @@ impl PairIndex {
             run_count += 1;
         }
         let runs = &runs[..run_count];
-        // The ranges first, then their first records, then the visits: the reads of each stage
-        // are independent of one another, so their cache misses overlap instead of waiting one
-        // by one behind each bucket's visits (the same hypotheses; on the ACES case's queries
-        // 0.93x their time over three alternating runs, 2026-12-18).
-        ranges.clear();
-        for cell in lo..=hi {
-            for a in self.bins.near(relative_rad[0], direction_tolerance_rad) {
-                for b in self.bins.near(relative_rad[1], direction_tolerance_rad) {
-                    let first = self.bucket(cell as usize, a, b);
-                    for &(from, to) in runs {
-                        let range = (
-                            self.starts[first + from] as usize,
-                            self.starts[first + to] as usize,
-                        );
-                        // Kept only when not empty, without a branch: whether a bucket is
-                        // empty is a coin toss.
-                        ranges.push(range);
-                        ranges.truncate(ranges.len() - usize::from(range.0 >= range.1));
-                    }
-                }
+        self.for_each_group(lookup, |first| {
+            for &(from, to) in runs {
+                let range = (
+                    self.starts[first + from] as usize,
+                    self.starts[first + to] as usize,
+                );
+                // Kept only when not empty, without a branch: whether a bucket is empty is a
+                // coin toss.
+                ranges.push(range);
+                ranges.truncate(ranges.len() - usize::from(range.0 >= range.1));
             }
+        });
+        for &(from, _) in ranges.iter() {
+            prefetch(&self.pairs[from]);
         }
-        let touched = ranges
-            .iter()
-            .fold(0.0f32, |sum, &(from, _)| sum + self.pairs[from].distance_m);
-        std::hint::black_box(touched);
-        for &(from, to) in ranges.iter() {
+    }
+
+    /// Visits the pairs of `ranges` in order.
+    fn visit(&self, ranges: &[(usize, usize)], mut visit: impl FnMut(&MapPair)) {
+        for &(from, to) in ranges {
             self.pairs[from..to].iter().for_each(&mut visit);
         }
     }
+}
+
+/// One look-up of a scan pair `s -> t` in the [`PairIndex`]: its distance, both directions
+/// relative to `s -> t`, and the base bins whose headings the prior may allow.
+#[derive(Debug, Clone, Copy)]
+struct PairLookup {
+    distance_m: f64,
+    relative_rad: [f64; 2],
+    bases: [bool; BASE_BINS],
+}
+
+/// A hint to fetch the cache line holding `value` (no effect on the program's results; a no-op
+/// off x86-64).
+#[inline(always)]
+fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch reads nothing into the program and cannot fault; the address is a
+    // reference's.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+            (value as *const T).cast::<i8>(),
+        );
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
 }
 
 /// What proposed a hypothesis.
@@ -1007,8 +1065,9 @@ impl MapFeatures {
         }
 
         if c.use_pairs {
-            // The bucket ranges of one look-up, reused across the scan's pairs.
-            let mut ranges = Vec::new();
+            // Both orders of every scan pair in range (the map pair is stored one way round), each
+            // a look-up; the scan keypoints of each.
+            let mut lookups: Vec<(usize, usize, f64, PairLookup)> = Vec::new();
             for x in 0..used.len() {
                 for y in x + 1..used.len() {
                     let (a, b) = (used[x], used[y]);
@@ -1017,68 +1076,104 @@ impl MapFeatures {
                         continue;
                     }
                     stats.scan_pairs += 1;
-                    // The map pair is stored one way round; both orders of the scan pair are tried.
                     for (s, t) in [(a, b), (b, a)] {
                         let (_, rs, rt, scan_base) =
                             pair_invariants(&point(s), dir(s), &point(t), dir(t));
-                        let bases = allowed_bases(headings, scan_base);
-                        self.pairs.near(d, [rs, rt], &bases, &mut ranges, |pair| {
-                            stats.lookups += 1;
-                            if (pair.distance_m as f64 - d).abs() > tol
-                                || angle_distance(rs, pair.relative_rad[0] as f64) > dtol
-                                || angle_distance(rt, pair.relative_rad[1] as f64) > dtol
-                            {
-                                return;
-                            }
-                            // The heading the match would give, before its descriptors are read.
-                            if !headings.allows(pair.base_rad as f64 - scan_base) {
-                                stats.turned_away += 1;
-                                return;
-                            }
-                            let m = pair.ends.map(|e| e as usize);
-                            // A match whose bound is under `min_founding_score` can only join a
-                            // cluster: it is scored when the clustering finds it near one (most
-                            // are near none, and their descriptors are never read).
-                            let bound = 0.5
-                                * (similarity.upper_bound(s, m[0])
-                                    + similarity.upper_bound(t, m[1]));
-                            if bound < c.min_pair_score {
-                                return;
-                            }
-                            // No direction check after the fit: with two points its rotation is the
-                            // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
-                            // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
-                            let Some(map_from_laser) = fit_rigid_pair(
-                                &[point(s), point(t)],
-                                &[self.positions[m[0]], self.positions[m[1]]],
-                            ) else {
-                                return;
-                            };
-                            if bound < c.min_founding_score {
-                                stats.candidates += 1;
-                                proposals.joiners.push(Joiner {
-                                    translation: map_from_laser.translation.vector,
-                                    rotation: map_from_laser.rotation,
-                                    score: f64::NAN,
-                                    pair: [(s, m[0]), (t, m[1])].map(|(a, b)| (a as u32, b as u32)),
-                                });
-                                return;
-                            }
-                            // Sec. 3.3: the descriptors decide how much a geometric match is worth.
-                            let score = 0.5 * (similarity.get(s, m[0]) + similarity.get(t, m[1]));
-                            if score < c.min_pair_score {
-                                return;
-                            }
-                            stats.candidates += 1;
-                            proposals.push(Proposal {
-                                map_from_laser,
-                                score,
-                                source: HypothesisSource::Pair,
-                                correspondences: [(s, m[0]), (t, m[1]), (usize::MAX, usize::MAX)],
-                            });
-                        });
+                        let lookup = PairLookup {
+                            distance_m: d,
+                            relative_rad: [rs, rt],
+                            bases: allowed_bases(headings, scan_base),
+                        };
+                        lookups.push((s, t, scan_base, lookup));
                     }
                 }
+            }
+            // A software pipeline over the look-ups, in their order: while look-up `k`'s pairs are
+            // visited, `k + 1`'s bucket starts (prefetched a step before) give its ranges, whose
+            // first records are prefetched, and `k + 2`'s starts are prefetched. The bucket starts
+            // and first records were a fifth of the stage's time in a sampling profile (ACES case),
+            // each read waiting for memory. The same hypotheses; the prefetches on against off in
+            // one binary, query by query in six alternating passes (2026-12-24): the fast path's
+            // per-query ratio medians 0.966-0.973 over the cases and three logs.
+            let (mut ranges, mut next_ranges) = (Vec::new(), Vec::new());
+            for lookup in lookups.iter().take(2) {
+                self.pairs.prefetch_starts(&lookup.3);
+            }
+            if let Some(first) = lookups.first() {
+                self.pairs.ranges_near(&first.3, &mut ranges);
+            }
+            for k in 0..lookups.len() {
+                if let Some(after_next) = lookups.get(k + 2) {
+                    self.pairs.prefetch_starts(&after_next.3);
+                }
+                if let Some(next) = lookups.get(k + 1) {
+                    self.pairs.ranges_near(&next.3, &mut next_ranges);
+                }
+                let (
+                    s,
+                    t,
+                    scan_base,
+                    PairLookup {
+                        distance_m: d,
+                        relative_rad: [rs, rt],
+                        ..
+                    },
+                ) = lookups[k];
+                self.pairs.visit(&ranges, |pair| {
+                    stats.lookups += 1;
+                    if (pair.distance_m as f64 - d).abs() > tol
+                        || angle_distance(rs, pair.relative_rad[0] as f64) > dtol
+                        || angle_distance(rt, pair.relative_rad[1] as f64) > dtol
+                    {
+                        return;
+                    }
+                    // The heading the match would give, before its descriptors are read.
+                    if !headings.allows(pair.base_rad as f64 - scan_base) {
+                        stats.turned_away += 1;
+                        return;
+                    }
+                    let m = pair.ends.map(|e| e as usize);
+                    // A match whose bound is under `min_founding_score` can only join a
+                    // cluster: it is scored when the clustering finds it near one (most
+                    // are near none, and their descriptors are never read).
+                    let bound =
+                        0.5 * (similarity.upper_bound(s, m[0]) + similarity.upper_bound(t, m[1]));
+                    if bound < c.min_pair_score {
+                        return;
+                    }
+                    // No direction check after the fit: with two points its rotation is the
+                    // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
+                    // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
+                    let Some(map_from_laser) = fit_rigid_pair(
+                        &[point(s), point(t)],
+                        &[self.positions[m[0]], self.positions[m[1]]],
+                    ) else {
+                        return;
+                    };
+                    if bound < c.min_founding_score {
+                        stats.candidates += 1;
+                        proposals.joiners.push(Joiner {
+                            translation: map_from_laser.translation.vector,
+                            rotation: map_from_laser.rotation,
+                            score: f64::NAN,
+                            pair: [(s, m[0]), (t, m[1])].map(|(a, b)| (a as u32, b as u32)),
+                        });
+                        return;
+                    }
+                    // Sec. 3.3: the descriptors decide how much a geometric match is worth.
+                    let score = 0.5 * (similarity.get(s, m[0]) + similarity.get(t, m[1]));
+                    if score < c.min_pair_score {
+                        return;
+                    }
+                    stats.candidates += 1;
+                    proposals.push(Proposal {
+                        map_from_laser,
+                        score,
+                        source: HypothesisSource::Pair,
+                        correspondences: [(s, m[0]), (t, m[1]), (usize::MAX, usize::MAX)],
+                    });
+                });
+                std::mem::swap(&mut ranges, &mut next_ranges);
             }
         }
 
@@ -2409,7 +2504,12 @@ mod tests {
                 .map(|p| p.ends)
                 .collect();
             let mut found = Vec::new();
-            index.near(d, r, &bases, &mut Vec::new(), |p| {
+            let lookup = PairLookup {
+                distance_m: d,
+                relative_rad: r,
+                bases,
+            };
+            index.near(&lookup, &mut Vec::new(), |p| {
                 inspected += 1;
                 if within(p, d, r) {
                     found.push(p.ends);
