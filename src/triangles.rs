@@ -1092,9 +1092,12 @@ impl MapFeatures {
             // visited, `k + 1`'s bucket starts (prefetched a step before) give its ranges, whose
             // first records are prefetched, and `k + 2`'s starts are prefetched. The bucket starts
             // and first records were a fifth of the stage's time in a sampling profile (ACES case),
-            // each read waiting for memory. The same hypotheses; the prefetches on against off in
-            // one binary, query by query in six alternating passes (2026-12-24): the fast path's
-            // per-query ratio medians 0.966-0.973 over the cases and three logs.
+            // each read waiting for memory. The same hypotheses. Against the look-ups one at a time
+            // (their first records touched, as before), in one binary, query by query in six
+            // alternating passes (2026-12-24): the fast path's per-query ratio medians 0.973-0.992
+            // on the two cases and two logs, 0.981 over all (the prefetches alone, on against off
+            // in this pipeline: 0.966-0.973). Under callgrind the pipeline costs 1.02x the
+            // instructions and 1.07x the mispredicted branches of the shipped sample.
             let (mut ranges, mut next_ranges) = (Vec::new(), Vec::new());
             for lookup in lookups.iter().take(2) {
                 self.pairs.prefetch_starts(&lookup.3);

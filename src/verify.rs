@@ -353,14 +353,11 @@ impl Verifier {
                 continue;
             };
             progress.valid += 1;
-            match self.hit(&(laser + direction * r)) {
-                Hit::Strict => {
-                    progress.hits += 1;
-                    progress.strict_hits += 1;
-                }
-                Hit::NearUnknown => progress.hits += 1,
-                Hit::Miss => {}
-            }
+            // Counted without a branch on the kind of hit (a coin toss per beam): a strict hit
+            // counts in both, a hit near unknown cells in `hits` only.
+            let hit = self.hit(&(laser + direction * r));
+            progress.strict_hits += usize::from(hit == Hit::Strict);
+            progress.hits += usize::from(hit != Hit::Miss);
             if r <= c.max_check_range_m && r > c.through_wall_margin_m {
                 progress.checked += 1;
             }
