@@ -1066,8 +1066,14 @@ impl MapFeatures {
 
         if c.use_pairs {
             // Both orders of every scan pair in range (the map pair is stored one way round), each
-            // a look-up; the scan keypoints of each.
-            let mut lookups: Vec<(usize, usize, f64, PairLookup)> = Vec::new();
+            // a look-up: the scan keypoints `s -> t`, the direction of `s -> t` and the look-up.
+            struct ScanPairLookup {
+                s: usize,
+                t: usize,
+                scan_base: f64,
+                lookup: PairLookup,
+            }
+            let mut lookups: Vec<ScanPairLookup> = Vec::new();
             for x in 0..used.len() {
                 for y in x + 1..used.len() {
                     let (a, b) = (used[x], used[y]);
@@ -1084,7 +1090,12 @@ impl MapFeatures {
                             relative_rad: [rs, rt],
                             bases: allowed_bases(headings, scan_base),
                         };
-                        lookups.push((s, t, scan_base, lookup));
+                        lookups.push(ScanPairLookup {
+                            s,
+                            t,
+                            scan_base,
+                            lookup,
+                        });
                     }
                 }
             }
@@ -1099,29 +1110,30 @@ impl MapFeatures {
             // in this pipeline: 0.966-0.973). Under callgrind the pipeline costs 1.02x the
             // instructions and 1.07x the mispredicted branches of the shipped sample.
             let (mut ranges, mut next_ranges) = (Vec::new(), Vec::new());
-            for lookup in lookups.iter().take(2) {
-                self.pairs.prefetch_starts(&lookup.3);
+            for first in lookups.iter().take(2) {
+                self.pairs.prefetch_starts(&first.lookup);
             }
             if let Some(first) = lookups.first() {
-                self.pairs.ranges_near(&first.3, &mut ranges);
+                self.pairs.ranges_near(&first.lookup, &mut ranges);
             }
             for k in 0..lookups.len() {
                 if let Some(after_next) = lookups.get(k + 2) {
-                    self.pairs.prefetch_starts(&after_next.3);
+                    self.pairs.prefetch_starts(&after_next.lookup);
                 }
                 if let Some(next) = lookups.get(k + 1) {
-                    self.pairs.ranges_near(&next.3, &mut next_ranges);
+                    self.pairs.ranges_near(&next.lookup, &mut next_ranges);
                 }
-                let (
+                let ScanPairLookup {
                     s,
                     t,
                     scan_base,
-                    PairLookup {
-                        distance_m: d,
-                        relative_rad: [rs, rt],
-                        ..
-                    },
-                ) = lookups[k];
+                    lookup:
+                        PairLookup {
+                            distance_m: d,
+                            relative_rad: [rs, rt],
+                            ..
+                        },
+                } = lookups[k];
                 self.pairs.visit(&ranges, |pair| {
                     stats.lookups += 1;
                     if (pair.distance_m as f64 - d).abs() > tol
