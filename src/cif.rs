@@ -205,7 +205,7 @@ impl Signature {
 const SIGNATURE_SLACK: f64 = 1e-5;
 
 /// `sum_k min(a_k, b_k)`: on x86-64 two `pminub` and two `psadbw` (against zero, which sums
-/// bytes), about a dozen instructions where the byte-widening loop took 40.
+/// bytes) instead of the loop of widened bytes the compiler makes of the scalar version.
 fn signature_min_sum(a: &[u8; DESCRIPTOR_LEN], b: &[u8; DESCRIPTOR_LEN]) -> u32 {
     #[cfg(target_arch = "x86_64")]
     {

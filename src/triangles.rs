@@ -1148,11 +1148,11 @@ impl MapFeatures {
                         return;
                     }
                     let m = pair.ends.map(|e| e as usize);
+                    let matched = [(s, m[0]), (t, m[1])];
                     // A match whose bound is under `min_founding_score` can only join a
                     // cluster: it is scored when the clustering finds it near one (most
                     // are near none, and their descriptors are never read).
-                    let bound =
-                        0.5 * (similarity.upper_bound(s, m[0]) + similarity.upper_bound(t, m[1]));
+                    let bound = similarity.pair_bound(matched);
                     if bound < c.min_pair_score {
                         return;
                     }
@@ -1167,16 +1167,10 @@ impl MapFeatures {
                     };
                     if bound < c.min_founding_score {
                         stats.candidates += 1;
-                        proposals.joiners.push(Joiner {
-                            translation: map_from_laser.translation.vector,
-                            rotation: map_from_laser.rotation,
-                            score: f64::NAN,
-                            pair: [(s, m[0]), (t, m[1])].map(|(a, b)| (a as u32, b as u32)),
-                        });
+                        proposals.push_unscored(&map_from_laser, matched);
                         return;
                     }
-                    // Sec. 3.3: the descriptors decide how much a geometric match is worth.
-                    let score = 0.5 * (similarity.get(s, m[0]) + similarity.get(t, m[1]));
+                    let score = similarity.pair_score(matched);
                     if score < c.min_pair_score {
                         return;
                     }
@@ -1194,8 +1188,7 @@ impl MapFeatures {
 
         // A lazily scored pair match's score, as the look-up would have computed it.
         let joiner_score = |j: &Joiner| {
-            let [(s, m0), (t, m1)] = j.pair.map(|(a, b)| (a as usize, b as usize));
-            let score = 0.5 * (similarity.get(s, m0) + similarity.get(t, m1));
+            let score = similarity.pair_score(j.pair.map(|(a, b)| (a as usize, b as usize)));
             (score >= c.min_pair_score).then_some(score)
         };
         let (hypotheses, clusters) = cluster(proposals, c, c.max_hypotheses, joiner_score);
@@ -1498,6 +1491,17 @@ impl<'a> SimilarityMemo<'a> {
         }
     }
 
+    /// A pair match's score (Sec. 3.3: the descriptors decide how much a geometric match is
+    /// worth): the mean intersection of its two keypoint pairs `(scan, map)`.
+    fn pair_score(&mut self, [(s, m0), (t, m1)]: [(usize, usize); 2]) -> f64 {
+        0.5 * (self.get(s, m0) + self.get(t, m1))
+    }
+
+    /// At least [`SimilarityMemo::pair_score`] of the same pairs, from their signatures alone.
+    fn pair_bound(&self, [(s, m0), (t, m1)]: [(usize, usize); 2]) -> f64 {
+        0.5 * (self.upper_bound(s, m0) + self.upper_bound(t, m1))
+    }
+
     /// At least [`SimilarityMemo::get`] of `s` and `m`, from their signatures alone (no memory of
     /// the memo or of the 128-byte histograms read).
     fn upper_bound(&self, s: usize, m: usize) -> f64 {
@@ -1558,6 +1562,17 @@ impl Proposals {
                 pair: [(u32::MAX, u32::MAX); 2],
             });
         }
+    }
+
+    /// A pair match that can only join (its bound is under `founding`), to be scored from its
+    /// keypoint pairs `(scan, map)` when the clustering finds it near a cluster.
+    fn push_unscored(&mut self, map_from_laser: &Pose2, pair: [(usize, usize); 2]) {
+        self.joiners.push(Joiner {
+            translation: map_from_laser.translation.vector,
+            rotation: map_from_laser.rotation,
+            score: f64::NAN,
+            pair: pair.map(|(s, m)| (s as u32, m as u32)),
+        });
     }
 }
 
