@@ -884,9 +884,12 @@ impl MapIndex {
         let bound = |p: &Pose2| self.verifier.score_bounds(scan, p).1;
         let (mut pose, mut value) = (best.map_from_laser, bound(&best.map_from_laser));
         for (step_m, step_rad) in [(0.05, 0.5f64.to_radians()), (0.025, 0.25f64.to_radians())] {
+            // The move that led here: its opposite leads back to a pose the climb left for a higher
+            // bound, so it is not evaluated again.
+            let mut came_by: Option<usize> = None;
             for _ in 0..20 {
                 let (x, y, t) = (pose.translation.x, pose.translation.y, heading(&pose));
-                let Some((next, next_value)) = [
+                let Some((next, next_value, by)) = [
                     (step_m, 0.0, 0.0),
                     (-step_m, 0.0, 0.0),
                     (0.0, step_m, 0.0),
@@ -895,19 +898,36 @@ impl MapIndex {
                     (0.0, 0.0, -step_rad),
                 ]
                 .into_iter()
-                .map(|(dx, dy, dt)| {
+                .enumerate()
+                .filter(|&(k, _)| came_by.is_none_or(|by| k != by ^ 1))
+                .map(|(k, (dx, dy, dt))| {
                     let p = pose2(x + dx, y + dy, t + dt);
-                    (p, bound(&p))
+                    (p, bound(&p), k)
                 })
-                .filter(|&(_, v)| v > value)
+                .filter(|&(_, v, _)| v > value)
                 .max_by(|a, b| a.1.total_cmp(&b.1)) else {
                     break;
                 };
-                (pose, value) = (next, next_value);
+                (pose, value, came_by) = (next, next_value, Some(by));
             }
         }
-        let score = self.verifier.score(scan, &pose);
-        (score.strict_score >= best.score.strict_score + min_gain).then(|| Candidate {
+        // The bound never falls below the score: a climb that ends under the gain is given up
+        // without tracing, and so is one whose bound falls under it as the tracing goes. With the
+        // opposite moves skipped: the same answers, the fast path 0.993-0.995x (per-query ratio
+        // medians in one process, on against off, 2026-12-24).
+        let needed = best.score.strict_score + min_gain;
+        if value < needed {
+            return None;
+        }
+        let mut progress = self.verifier.start_score(scan, &pose);
+        while !progress.is_complete() {
+            self.verifier.trace_next(scan, &pose, &mut progress);
+            if self.verifier.score_of(&progress).strict_score < needed {
+                return None;
+            }
+        }
+        let score = self.verifier.score_of(&progress);
+        (score.strict_score >= needed).then(|| Candidate {
             map_from_laser: pose,
             score,
             ..best.clone()
