@@ -1642,45 +1642,77 @@ impl CellBox {
 }
 
 /// The clustering cells within one cell of a cluster's (the 3 x 3 cells a proposal searches),
-/// as bits over the founders' cells grown by one: a proposal in a cell not marked can join no
-/// cluster. Over 2^26 cells (proposals spread over kilometres) every cell counts as marked.
+/// with the heading octants within one of the cluster's: a byte per cell over the founders' cells
+/// grown by one, bit `k` for octant `k`. A proposal whose cell and octant are not marked can join
+/// no cluster (its heading is within `cluster_angle_rad` of no cluster's nearby, an octant being
+/// wider than that). Over 2^23 cells (proposals spread over kilometres) everything counts as
+/// marked; with a heading tolerance of a tenth of a turn or more, every octant does. With the
+/// octants, and the founders tested as the joiners are (2026-12-24): the same answers, the fast
+/// path 0.981x (per-query ratio median in one process, on against off; the ACES case 0.955, Intel
+/// 0.998). On the ACES case's queries a fifth of the searches had been a founder's with no cluster
+/// near, and a quarter a joiner's with clusters near but none within the heading tolerance.
 struct NearCells {
     cells: CellBox,
-    bits: Option<Vec<u64>>,
+    octants: Option<Vec<u8>>,
+    /// The octants a cluster marks, around octant 0 (rotated to the cluster's).
+    spread: u8,
 }
 
 impl NearCells {
-    fn around(cells: &[(i64, i64)]) -> Self {
+    fn around(cells: &[(i64, i64)], cluster_angle_rad: f64) -> Self {
         let cells = CellBox::around(cells);
-        let bits = cells
+        let octants = cells
             .count()
-            .filter(|&n| n <= 1 << 26)
-            .map(|n| vec![0u64; (n as usize).div_ceil(64)]);
-        Self { cells, bits }
+            .filter(|&n| n <= 1 << 23)
+            .map(|n| vec![0u8; n as usize]);
+        // Octant 0 and its neighbours 7 and 1, unless the tolerance could reach past them.
+        let spread = if cluster_angle_rad < 0.2 * PI {
+            0b1000_0011
+        } else {
+            u8::MAX
+        };
+        Self {
+            cells,
+            octants,
+            spread,
+        }
     }
 
-    /// Marks the 3 x 3 cells around a cluster's cell (one of the cells it was built around).
-    fn mark(&mut self, (x, y): (i64, i64)) {
+    /// Marks the 3 x 3 cells around a cluster's cell (one of the cells it was built around), for
+    /// the octants within one of the cluster's.
+    fn mark(&mut self, (x, y): (i64, i64), octant: u32) {
+        let Some(octants) = &mut self.octants else {
+            return;
+        };
+        let mask = self.spread.rotate_left(octant);
         for dx in -1..=1 {
             for dy in -1..=1 {
-                let Some(b) = self.cells.index((x + dx, y + dy)) else {
-                    continue;
-                };
-                if let Some(bits) = &mut self.bits {
-                    bits[b / 64] |= 1 << (b % 64);
+                if let Some(b) = self.cells.index((x + dx, y + dy)) {
+                    octants[b] |= mask;
                 }
             }
         }
     }
 
-    fn contains(&self, cell: (i64, i64)) -> bool {
-        let Some(bits) = &self.bits else {
+    fn contains(&self, cell: (i64, i64), octant: u32) -> bool {
+        let Some(octants) = &self.octants else {
             return true;
         };
         self.cells
             .index(cell)
-            .is_some_and(|b| bits[b / 64] & (1 << (b % 64)) != 0)
+            .is_some_and(|b| octants[b] & (1 << octant) != 0)
     }
+}
+
+/// The octant (0 to 7, counter-clockwise from the x axis, 45 degrees each) of a heading, from the
+/// signs of its cosine and sine and which is larger: no `atan2`. Headings within 45 degrees of each
+/// other lie in the same or adjacent octants.
+fn heading_octant(rotation: &UnitComplex<f64>) -> u32 {
+    let (upper, right) = (rotation.im >= 0.0, rotation.re >= 0.0);
+    let steep = rotation.im.abs() > rotation.re.abs();
+    // Quadrants 0 to 3 counter-clockwise; the first half of quadrants 0 and 2 is the flat one.
+    let quadrant = 2 * u32::from(!upper) + u32::from(upper ^ right);
+    2 * quadrant + u32::from(steep ^ (quadrant & 1 == 1))
 }
 
 /// The first and last cluster of each clustering cell (chained through `Tally::next`): dense over
@@ -1880,7 +1912,7 @@ fn cluster(
         .iter()
         .map(|p| key(&p.map_from_laser.translation.vector))
         .collect();
-    let mut near = NearCells::around(&founder_cells);
+    let mut near = NearCells::around(&founder_cells, c.cluster_angle_rad);
     // Every founder looks up nine cells, and most start a cluster of their own; each cell's clusters
     // are chained through the tallies (first, last).
     let mut grid = ClusterCells::over(&near, founders.len());
@@ -1889,16 +1921,21 @@ fn cluster(
             p.map_from_laser.translation.vector,
             p.map_from_laser.rotation,
         );
-        if let Some(h) = find(&grid, &tallies, cell, &t, &r) {
-            tallies[h].votes += 1;
-            tallies[h].support += p.score;
-            continue;
+        // A founder with no cluster near its cell and octant starts one without a search (half
+        // of them on the ACES case's queries).
+        let octant = heading_octant(&r);
+        if near.contains(cell, octant) {
+            if let Some(h) = find(&grid, &tallies, cell, &t, &r) {
+                tallies[h].votes += 1;
+                tallies[h].support += p.score;
+                continue;
+            }
         }
         let new = tallies.len() as u32;
         if let Some(last) = grid.append(cell, new) {
             tallies[last as usize].next = new;
         }
-        near.mark(cell);
+        near.mark(cell, octant);
         tallies.push(Tally {
             first: i,
             translation: p.map_from_laser.translation.vector,
@@ -1913,7 +1950,7 @@ fn cluster(
     // search.
     for p in &joiners {
         let cell = key(&p.translation);
-        if !near.contains(cell) {
+        if !near.contains(cell, heading_octant(&p.rotation)) {
             continue;
         }
         let Some(h) = find(&grid, &tallies, cell, &p.translation, &p.rotation) else {
@@ -2366,32 +2403,78 @@ mod tests {
     }
 
     #[test]
-    fn near_cells_hold_exactly_the_cells_within_one_of_a_marked_cell() {
+    fn near_cells_hold_exactly_the_cells_and_octants_within_one_of_a_marked_one() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let circular = |a: u32, b: u32| (a + 8 - b) % 8;
         for _ in 0..200 {
             let cells = random_cells(&mut rng, 20, 30);
-            let mut near = NearCells::around(&cells);
-            let marked: Vec<(i64, i64)> = cells
-                .iter()
-                .copied()
-                .filter(|_| rng.random_bool(0.5))
-                .collect();
-            for &c in &marked {
-                near.mark(c);
+            let mut near = NearCells::around(&cells, 3f64.to_radians());
+            let mut marked: Vec<((i64, i64), u32)> = Vec::new();
+            for &c in &cells {
+                if rng.random_bool(0.5) {
+                    marked.push((c, rng.random_range(0..8)));
+                }
+            }
+            for &(c, octant) in &marked {
+                near.mark(c, octant);
             }
             for x in -35..35 {
                 for y in -35..35 {
-                    let expected = marked
-                        .iter()
-                        .any(|&(mx, my)| (mx - x).abs() <= 1 && (my - y).abs() <= 1);
-                    assert_eq!(near.contains((x, y)), expected, "{x} {y} {marked:?}");
+                    for octant in 0..8 {
+                        let expected = marked.iter().any(|&((mx, my), mo)| {
+                            (mx - x).abs() <= 1
+                                && (my - y).abs() <= 1
+                                && [0, 1, 7].contains(&circular(octant, mo))
+                        });
+                        assert_eq!(
+                            near.contains((x, y), octant),
+                            expected,
+                            "{x} {y} {octant} {marked:?}"
+                        );
+                    }
                 }
             }
         }
-        // Founders kilometres apart: no bits, every cell may hold a cluster.
-        let far = NearCells::around(&[(0, 0), (1 << 20, 1 << 20)]);
-        assert!(far.contains((5, -7)) && far.contains((i64::MIN, i64::MAX)));
+        // A heading tolerance past an octant's neighbours: a cluster marks every octant.
+        let mut wide = NearCells::around(&[(0, 0)], 40f64.to_radians());
+        wide.mark((0, 0), 2);
+        assert!((0..8).all(|octant| wide.contains((1, -1), octant)));
+        assert!(!wide.contains((2, 0), 2));
+        // Founders kilometres apart: no cells, every cell may hold a cluster.
+        let far = NearCells::around(&[(0, 0), (1 << 20, 1 << 20)], 3f64.to_radians());
+        assert!(far.contains((5, -7), 0) && far.contains((i64::MIN, i64::MAX), 7));
+    }
+
+    #[test]
+    fn headings_within_the_clustering_tolerance_lie_in_the_same_or_adjacent_octants() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let tolerance = 35f64.to_radians();
+        let octant_of = |angle: f64| heading_octant(&UnitComplex::new(angle));
+        // Each octant is the 45 degrees it names (away from its edges' rounding).
+        for k in 0..8 {
+            let middle = (k as f64 + 0.5) * PI / 4.0;
+            assert_eq!(octant_of(middle), k, "{k}");
+            assert_eq!(octant_of(middle - 0.39), k, "{k}");
+            assert_eq!(octant_of(middle + 0.39), k, "{k}");
+        }
+        for _ in 0..100_000 {
+            let a = rng.random_range(-PI..PI);
+            // Axes and diagonals, where the octants meet, as often as anywhere else.
+            let a = if rng.random_bool(0.3) {
+                (a / (PI / 4.0)).round() * PI / 4.0
+            } else {
+                a
+            };
+            let b = a + rng.random_range(-tolerance..=tolerance);
+            let (oa, ob) = (octant_of(a), octant_of(b));
+            assert!(oa < 8 && ob < 8);
+            assert!(
+                [0, 1, 7].contains(&((oa + 8 - ob) % 8)),
+                "{a} {b} {oa} {ob}"
+            );
+        }
     }
 
     #[test]
@@ -2400,7 +2483,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         for _ in 0..100 {
             let cells = random_cells(&mut rng, 40, 12);
-            let near = NearCells::around(&cells);
+            let near = NearCells::around(&cells, 3f64.to_radians());
             let mut dense = ClusterCells::over(&near, cells.len());
             assert!(matches!(dense, ClusterCells::Dense { .. }));
             let mut sparse = ClusterCells::Sparse(HashMap::default());
@@ -2435,7 +2518,7 @@ mod tests {
             }
         }
         // A box too large to hold densely.
-        let far = NearCells::around(&[(0, 0), (1 << 12, 1 << 12)]);
+        let far = NearCells::around(&[(0, 0), (1 << 12, 1 << 12)], 3f64.to_radians());
         assert!(matches!(
             ClusterCells::over(&far, 2),
             ClusterCells::Sparse(_)
