@@ -926,10 +926,10 @@ impl MapIndex {
                 return None;
             }
         }
-        let score = self.verifier.score_of(&progress);
-        (score.strict_score >= needed).then(|| Candidate {
+        // Complete: the bound is the score, and it reached `needed`.
+        Some(Candidate {
             map_from_laser: pose,
-            score,
+            score: self.verifier.score_of(&progress),
             ..best.clone()
         })
     }

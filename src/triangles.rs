@@ -1913,8 +1913,8 @@ fn cluster(
         .map(|p| key(&p.map_from_laser.translation.vector))
         .collect();
     let mut near = NearCells::around(&founder_cells, c.cluster_angle_rad);
-    // Every founder looks up nine cells, and most start a cluster of their own; each cell's clusters
-    // are chained through the tallies (first, last).
+    // A founder near a cluster (in cell and octant) looks up nine cells, and most start a cluster
+    // of their own; each cell's clusters are chained through the tallies (first, last).
     let mut grid = ClusterCells::over(&near, founders.len());
     for (i, (p, &cell)) in founders.iter().zip(&founder_cells).enumerate() {
         let (t, r) = (
