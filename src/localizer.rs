@@ -911,25 +911,16 @@ impl MapIndex {
                 (pose, value, came_by) = (next, next_value, Some(by));
             }
         }
-        // The bound never falls below the score: a climb that ends under the gain is given up
-        // without tracing, and so is one whose bound falls under it as the tracing goes. With the
-        // opposite moves skipped: the same answers, the fast path 0.993-0.995x (per-query ratio
-        // medians in one process, on against off, 2026-12-24).
-        let needed = best.score.strict_score + min_gain;
-        if value < needed {
-            return None;
-        }
-        let mut progress = self.verifier.start_score(scan, &pose);
-        while !progress.is_complete() {
-            self.verifier.trace_next(scan, &pose, &mut progress);
-            if self.verifier.score_of(&progress).strict_score < needed {
-                return None;
-            }
-        }
-        // Complete: the bound is the score, and it reached `needed`.
+        // A climb whose bound ends under the gain is given up without tracing, and the tracing
+        // stops as soon as the bound falls under it. With the opposite moves skipped: the same
+        // answers, the fast path 0.993-0.995x (per-query ratio medians in one process, on against
+        // off, 2026-12-24).
+        let score =
+            self.verifier
+                .score_reaching(scan, &pose, best.score.strict_score + min_gain)?;
         Some(Candidate {
             map_from_laser: pose,
-            score: self.verifier.score_of(&progress),
+            score,
             ..best.clone()
         })
     }

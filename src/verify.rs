@@ -325,6 +325,28 @@ impl Verifier {
         self.score_of(&progress)
     }
 
+    /// [`score`](Self::score) when its strict score reaches `min_strict_score`, `None` otherwise:
+    /// the tracing stops as soon as the bound falls under it (the bound never falls below the
+    /// score).
+    pub fn score_reaching(
+        &self,
+        scan: &Scan,
+        map_from_laser: &Pose2,
+        min_strict_score: f64,
+    ) -> Option<PoseScore> {
+        let mut progress = self.start_score(scan, map_from_laser);
+        loop {
+            let bound = self.score_of(&progress);
+            if bound.strict_score < min_strict_score {
+                return None;
+            }
+            if progress.is_complete() {
+                return Some(bound);
+            }
+            self.trace_next(scan, map_from_laser, &mut progress);
+        }
+    }
+
     /// [`score`](Self::score) begun: the endpoints counted, no beam traced yet. The score is then
     /// completed phase by phase ([`trace_next`](Self::trace_next)), and [`score_of`](Self::score_of)
     /// gives an upper bound of it in between (exact once complete): a candidate that cannot win
@@ -920,6 +942,36 @@ mod tests {
         }
         // The bound is loose exactly where beams cross walls, which random poses do often.
         assert!(penalised > 50, "{penalised}");
+    }
+
+    #[test]
+    fn a_score_reaching_a_threshold_is_the_score_exactly_when_it_does() {
+        let grid = room();
+        let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
+        let scan = simulate(&grid, &pose2(6.5, 2.2, 0.3));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        let (mut reached, mut missed) = (0, 0);
+        for _ in 0..300 {
+            let pose = random_pose_around_the_room(&mut rng);
+            let full = verifier.score(&scan, &pose);
+            // Around the score, on both sides and at it.
+            let threshold = match rng.random_range(0..3) {
+                0 => full.strict_score,
+                _ => full.strict_score + rng.random_range(-0.1..0.1),
+            };
+            match verifier.score_reaching(&scan, &pose, threshold) {
+                Some(score) => {
+                    assert_eq!(score, full);
+                    assert!(full.strict_score >= threshold);
+                    reached += 1;
+                }
+                None => {
+                    assert!(full.strict_score < threshold, "{full:?} {threshold}");
+                    missed += 1;
+                }
+            }
+        }
+        assert!(reached > 20 && missed > 20, "{reached} {missed}");
     }
 
     #[test]
