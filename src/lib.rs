@@ -47,6 +47,22 @@ pub mod scan;
 pub mod triangles;
 pub mod verify;
 
+/// A hint to fetch the cache line holding `value` (no effect on the program's results; a no-op
+/// off x86-64).
+#[inline(always)]
+pub(crate) fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch reads nothing into the program and cannot fault; the address is a
+    // reference's.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+            (value as *const T).cast::<i8>(),
+        );
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
+}
+
 pub use error::{ConfigError, Location, MapError, ReadError, ReadErrorKind, WriteError};
 pub use geometry::Pose2;
 pub use map::OccupancyGrid;

@@ -39,6 +39,7 @@ use crate::geometry::{
 use crate::heading_prior::HeadingMask;
 use crate::keypoints::{KeypointDetector, KeypointKind};
 use crate::map::{CellState, DistanceField, OccupancyGrid};
+use crate::prefetch;
 use crate::resample::Resampler;
 use crate::scan::Scan;
 use nalgebra::{Point2, UnitComplex, Vector2};
@@ -566,22 +567,6 @@ struct PairLookup {
     distance_m: f64,
     relative_rad: [f64; 2],
     bases: [bool; BASE_BINS],
-}
-
-/// A hint to fetch the cache line holding `value` (no effect on the program's results; a no-op
-/// off x86-64).
-#[inline(always)]
-fn prefetch<T>(value: &T) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: a prefetch reads nothing into the program and cannot fault; the address is a
-    // reference's.
-    unsafe {
-        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-            (value as *const T).cast::<i8>(),
-        );
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = value;
 }
 
 /// What proposed a hypothesis.

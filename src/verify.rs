@@ -399,10 +399,14 @@ impl Verifier {
         let laser = Point2::from(map_from_laser.translation.vector);
         let resolution = self.grid.resolution_m();
         let step_min = 0.5 * resolution;
-        // The beams of this phase that get traced: (direction, distance so far, where to stop).
-        // Room for the phase's share of the beams: a collect of a filtered iterator grows the
-        // vector from 4 (four copies for a 180-beam scan, on every phase of every trace).
-        let mut marching: Vec<(Vector2<f64>, f64, f64)> =
+        let distances = self.distances.distances_m();
+        // Every beam starts at the laser's cell.
+        let laser_cell = self.distances.index_of(&laser);
+        // The beams of this phase that get traced: (direction, distance so far, where to stop, the
+        // cell at the distance so far). Room for the phase's share of the beams: a collect of a
+        // filtered iterator grows the vector from 4 (four copies for a 180-beam scan, on every
+        // phase of every trace).
+        let mut marching: Vec<(Vector2<f64>, f64, f64, Option<usize>)> =
             Vec::with_capacity(scan.ranges_m.len().div_ceil(TRACE_PHASES));
         marching.extend(
             beam_directions(scan, heading(map_from_laser))
@@ -413,6 +417,7 @@ impl Verifier {
                         direction,
                         0.0,
                         r - c.through_wall_margin_m,
+                        laser_cell,
                     ))
                 }),
         );
@@ -422,19 +427,28 @@ impl Verifier {
         // round: the reads of different beams overlap instead of queueing behind one another. Every
         // beam takes the steps it took marched alone (`stop` > 0, so each takes at least one), so
         // the counts are the same (2026-12-18, evening: the decision's tracing 0.55-0.6x the time
-        // on the report's queries of Intel, ACES and freiburg-079).
+        // on the report's queries of Intel, ACES and freiburg-079). A step's cell is found, and its
+        // distance prefetched, as the step is taken, a round before the beam reads it: the same
+        // answers, the fast path 0.958-0.962x (per-query ratio medians in one process, on against
+        // off, three runs, 2026-12-24).
         while !marching.is_empty() {
             let mut k = 0;
             while k < marching.len() {
-                let (direction, t, stop) = &mut marching[k];
-                let done = match self.distances.at_point(&(laser + *direction * *t)) {
+                let (direction, t, stop, cell) = &mut marching[k];
+                let done = match cell.map(|i| distances[i]) {
                     Some(0.0) => {
                         progress.through += 1;
                         true
                     }
                     Some(d) => {
                         *t += (d as f64 - resolution).max(step_min);
-                        *t >= *stop
+                        *t >= *stop || {
+                            *cell = self.distances.index_of(&(laser + *direction * *t));
+                            if let Some(i) = *cell {
+                                crate::prefetch(&distances[i]);
+                            }
+                            false
+                        }
                     }
                     None => true,
                 };
