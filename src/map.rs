@@ -257,6 +257,11 @@ pub struct DistanceField {
     /// `1 / resolution_m`, for [`axis_cell`].
     inverse_resolution: f64,
     map_from_grid: Pose2,
+    /// Whether `map_from_grid` has no yaw (most maps), so that a point's grid coordinates are a
+    /// subtraction: the inverse rotation by exactly 1 + 0i gives the same values (up to the sign
+    /// of a zero, which no cell index depends on) in six more operations, on every endpoint and
+    /// tracing step of verification.
+    unrotated: bool,
     distances_m: Vec<f32>,
 }
 
@@ -303,6 +308,8 @@ impl DistanceField {
             resolution_m: grid.resolution_m,
             inverse_resolution: 1.0 / grid.resolution_m,
             map_from_grid: grid.map_from_grid,
+            unrotated: grid.map_from_grid.rotation.re == 1.0
+                && grid.map_from_grid.rotation.im == 0.0,
             distances_m,
         }
     }
@@ -321,7 +328,13 @@ impl DistanceField {
     /// The row-major index of the cell holding a map-frame point (that of
     /// [`distances_m`](Self::distances_m) and of the grid's cells), or `None` outside the grid.
     pub fn index_of(&self, p_map: &Point2<f64>) -> Option<usize> {
-        let p = self.map_from_grid.inverse_transform_point(p_map);
+        // The same answers, the fast path 0.977-0.978x (per-query ratio medians in one process, on
+        // against off, two runs, 2026-12-24).
+        let p = if self.unrotated {
+            p_map - self.map_from_grid.translation.vector
+        } else {
+            self.map_from_grid.inverse_transform_point(p_map)
+        };
         let col = axis_cell(p.x, self.resolution_m, self.inverse_resolution, self.width)?;
         let row = axis_cell(p.y, self.resolution_m, self.inverse_resolution, self.height)?;
         Some(row * self.width + col)
@@ -499,6 +512,44 @@ mod tests {
         for i in 0..12 {
             let cell = grid.cell_at(i);
             assert_eq!(grid.world_to_cell(&grid.cell_center(cell)), Some(cell));
+        }
+    }
+
+    #[test]
+    fn distance_field_cells_are_the_grids_with_and_without_a_yawed_origin() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (w, h, resolution) = (40, 30, 0.05);
+        for origin in [
+            pose2(-7.501696, -22.793551, 0.0),
+            pose2(0.0, 0.0, 0.0),
+            pose2(1.3, -0.4, 0.3),
+        ] {
+            let grid = OccupancyGrid::filled(w, h, resolution, origin, FREE).unwrap();
+            let field = grid.distance_field();
+            for _ in 0..100_000 {
+                // Anywhere in and around the grid, and on its cell borders (grid frame) give or
+                // take a rounding.
+                let local = match rng.random_range(0..2) {
+                    0 => Point2::new(
+                        rng.random_range(-0.5..w as f64 * resolution + 0.5),
+                        rng.random_range(-0.5..h as f64 * resolution + 0.5),
+                    ),
+                    _ => Point2::new(
+                        rng.random_range(-1..=w as i64 + 1) as f64 * resolution,
+                        rng.random_range(-1..=h as i64 + 1) as f64 * resolution,
+                    ),
+                };
+                let p = origin * local;
+                let p = Point2::new(
+                    p.x + rng.random_range(-1e-12..1e-12),
+                    p.y + rng.random_range(-1e-12..1e-12),
+                );
+                assert_eq!(
+                    field.index_of(&p),
+                    grid.world_to_cell(&p).map(|cell| grid.index(cell)),
+                    "{p} with the origin at {origin}"
+                );
+            }
         }
     }
 
