@@ -968,28 +968,26 @@ impl MapIndex {
     /// shared buildings where one of best and runner-up was right, only the right one was agreed 16
     /// times and only the wrong one 3 times (every 7th query: 11 and 1).
     fn decide(&self, candidates: &[Candidate]) -> Decision {
-        let scored: Vec<(Pose2, PoseScore)> = candidates
-            .iter()
-            .map(|c| (c.map_from_laser, c.score))
-            .collect();
-        self.decide_on(candidates, &scored)
+        self.decide_on(candidates, |c| c.score)
     }
 
     /// [`decide`](Self::decide) on the strict scores ([`PoseScore::strict_score`]).
     fn decide_strictly(&self, candidates: &[Candidate]) -> Decision {
-        let scored: Vec<(Pose2, PoseScore)> = candidates
-            .iter()
-            .map(|c| (c.map_from_laser, c.score.strict()))
-            .collect();
-        self.decide_on(candidates, &scored)
+        self.decide_on(candidates, |c| c.score.strict())
     }
 
-    fn decide_on(&self, candidates: &[Candidate], scored: &[(Pose2, PoseScore)]) -> Decision {
-        let mut decision = self.verifier.decide(scored);
+    fn decide_on(
+        &self,
+        candidates: &[Candidate],
+        score: impl Fn(&Candidate) -> PoseScore,
+    ) -> Decision {
+        let mut decision = self.verifier.decide_by(candidates.len(), |i| {
+            (candidates[i].map_from_laser, score(&candidates[i]))
+        });
         if let (Status::Ambiguous, Some(best), Some(runner)) =
             (decision.status, decision.best, decision.runner_up)
         {
-            let margin = scored[best].1.score - scored[runner].1.score;
+            let margin = score(&candidates[best]).score - score(&candidates[runner]).score;
             if self
                 .layering
                 .agreed_min_margin

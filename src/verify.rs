@@ -613,26 +613,39 @@ impl Verifier {
     ///   pose with fewer hits (freiburg-079 query 1095: 291 hits and 67 misses in unknown cells
     ///   against 335 hits and 14 at the right pose).
     pub fn decide(&self, scored: &[(Pose2, PoseScore)]) -> Decision {
-        let mut order: Vec<usize> = (0..scored.len()).collect();
-        order.sort_by(|&i, &j| scored[j].1.score.total_cmp(&scored[i].1.score));
-        let Some(&best) = order.first() else {
+        self.decide_by(scored.len(), |i| scored[i])
+    }
+
+    /// [`decide`](Self::decide) over `count` scored poses, the `i`-th from `scored(i)`: what the
+    /// localizer's decisions (several per query while the scores settle) read without gathering
+    /// the poses first.
+    pub fn decide_by(
+        &self,
+        count: usize,
+        scored: impl Fn(usize) -> (Pose2, PoseScore),
+    ) -> Decision {
+        // The best: the first of the highest scores (in `f64::total_cmp`'s order); the runner-up:
+        // the first of the highest scores distinct from it. A stable sort by descending score
+        // puts them first.
+        let score = |i: usize| scored(i).1.score;
+        let Some((best, best_score)) = first_highest(0..count, score) else {
             return Decision {
                 status: Status::NotFound,
                 best: None,
                 runner_up: None,
             };
         };
-        let runner_up = order
-            .iter()
-            .skip(1)
-            .copied()
-            .find(|&i| self.distinct(&scored[i].0, &scored[best].0));
-        let best_score = scored[best].1.score;
-        let runner_score = runner_up.map_or(0.0, |i| scored[i].1.score);
+        let best_pose = scored(best).0;
+        let runner = first_highest(
+            (0..count).filter(|&i| i != best && self.distinct(&scored(i).0, &best_pose)),
+            score,
+        );
+        let runner_up = runner.map(|(i, _)| i);
+        let runner_score = runner.map_or(0.0, |(_, score)| score);
         let c = &self.config;
         let margin = best_score - runner_score;
         let weak_but_clear = best_score >= c.weak_min_score
-            && scored[best].1.hit_fraction >= c.weak_min_hit_fraction
+            && scored(best).1.hit_fraction >= c.weak_min_hit_fraction
             && margin >= c.weak_min_margin;
         let status = if best_score < c.min_score {
             if weak_but_clear {
@@ -651,6 +664,20 @@ impl Verifier {
             runner_up,
         }
     }
+}
+
+/// The first of `candidates` with the highest `score` (in `f64::total_cmp`'s order), and its score.
+fn first_highest(
+    candidates: impl Iterator<Item = usize>,
+    score: impl Fn(usize) -> f64,
+) -> Option<(usize, f64)> {
+    candidates.fold(None, |best, i| {
+        let value = score(i);
+        match best {
+            Some((_, top)) if value.total_cmp(&top).is_le() => best,
+            _ => Some((i, value)),
+        }
+    })
 }
 
 /// The outcome of a localization.
@@ -1142,5 +1169,51 @@ mod tests {
         let d = verifier.decide(&[(a, weak(0.2, 0.9))]);
         assert_eq!(d.status, Status::NotFound);
         assert_eq!(verifier.decide(&[]).status, Status::NotFound);
+    }
+
+    #[test]
+    fn the_best_and_runner_up_are_the_first_two_distinct_of_a_stable_sort_by_score() {
+        let grid = room();
+        let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let mut with_runner_up = 0;
+        for _ in 0..2000 {
+            // Few poses and few score levels: ties of score, and poses not distinct from the best.
+            let scored: Vec<(Pose2, PoseScore)> = (0..rng.random_range(0..8))
+                .map(|_| {
+                    let pose = pose2(
+                        rng.random_range(0..3) as f64,
+                        1.0,
+                        rng.random_range(0..2) as f64 * 0.01,
+                    );
+                    let score = match rng.random_range(0..6) {
+                        0 => f64::NAN,
+                        k => k as f64 * 0.2,
+                    };
+                    let s = PoseScore {
+                        hit_fraction: 0.5,
+                        through_wall_fraction: 0.0,
+                        laser_in_free_space: true,
+                        score,
+                        strict_hit_fraction: 0.5,
+                        strict_score: score,
+                    };
+                    (pose, s)
+                })
+                .collect();
+            let mut order: Vec<usize> = (0..scored.len()).collect();
+            order.sort_by(|&i, &j| scored[j].1.score.total_cmp(&scored[i].1.score));
+            let best = order.first().copied();
+            let runner_up = best.and_then(|best| {
+                order[1..]
+                    .iter()
+                    .copied()
+                    .find(|&i| verifier.distinct(&scored[i].0, &scored[best].0))
+            });
+            let d = verifier.decide(&scored);
+            assert_eq!((d.best, d.runner_up), (best, runner_up), "{scored:?}");
+            with_runner_up += usize::from(runner_up.is_some());
+        }
+        assert!(with_runner_up > 500, "{with_runner_up}");
     }
 }
