@@ -880,16 +880,26 @@ impl MapIndex {
     /// gain `min_gain` in the verifier's score. Its covariance stays ICP's at the refined pose, a few
     /// centimetres or tenths of a degree away.
     fn polish(&self, scan: &Scan, best: &Candidate, min_gain: f64) -> Option<Candidate> {
-        // Strict hits only (see `LayeringConfig::polish_min_gain`).
-        let bound = |p: &Pose2| self.verifier.score_bounds(scan, p).1;
-        let (mut pose, mut value) = (best.map_from_laser, bound(&best.map_from_laser));
+        // The climb is on the strict bound of `Verifier::score_bounds` (see
+        // `LayeringConfig::polish_min_gain`), counted in strict hits: over one scan's valid beams
+        // the bounds compare as their counts do.
+        let hits_reaching =
+            |p: &Pose2, min_hits: usize| self.verifier.strict_hits_reaching(scan, p, min_hits);
+        let mut pose = best.map_from_laser;
+        let mut hits = hits_reaching(&pose, 0)?;
         for (step_m, step_rad) in [(0.05, 0.5f64.to_radians()), (0.025, 0.25f64.to_radians())] {
             // The move that led here: its opposite leads back to a pose the climb left for a higher
             // bound, so it is not evaluated again.
             let mut came_by: Option<usize> = None;
             for _ in 0..20 {
                 let (x, y, t) = (pose.translation.x, pose.translation.y, heading(&pose));
-                let Some((next, next_value, by)) = [
+                // The move to the neighbour with the most hits, more than here (the last of equals,
+                // as `Iterator::max_by` chose when each was counted in full). A neighbour's count
+                // stops once it cannot reach the best so far: the same climb, the fast path
+                // 0.986-0.987x (per-query ratio medians in one process, on against off, two runs,
+                // 2026-12-24).
+                let mut next: Option<(Pose2, usize, usize)> = None;
+                for (k, (dx, dy, dt)) in [
                     (step_m, 0.0, 0.0),
                     (-step_m, 0.0, 0.0),
                     (0.0, step_m, 0.0),
@@ -899,16 +909,20 @@ impl MapIndex {
                 ]
                 .into_iter()
                 .enumerate()
-                .filter(|&(k, _)| came_by.is_none_or(|by| k != by ^ 1))
-                .map(|(k, (dx, dy, dt))| {
+                {
+                    if came_by.is_some_and(|by| k == by ^ 1) {
+                        continue;
+                    }
                     let p = pose2(x + dx, y + dy, t + dt);
-                    (p, bound(&p), k)
-                })
-                .filter(|&(_, v, _)| v > value)
-                .max_by(|a, b| a.1.total_cmp(&b.1)) else {
+                    let min_hits = next.map_or(hits + 1, |(_, best, _)| best.max(hits + 1));
+                    if let Some(h) = hits_reaching(&p, min_hits) {
+                        next = Some((p, h, k));
+                    }
+                }
+                let Some((p, h, by)) = next else {
                     break;
                 };
-                (pose, value, came_by) = (next, next_value, Some(by));
+                (pose, hits, came_by) = (p, h, Some(by));
             }
         }
         // A climb whose bound ends under the gain is given up without tracing, and the tracing

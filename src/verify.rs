@@ -509,6 +509,33 @@ impl Verifier {
         (bounds.score, bounds.strict_score)
     }
 
+    /// The strict hits behind [`score_bounds`](Self::score_bounds)' strict bound (0 where the laser
+    /// may not stand) when there are at least `min_hits`; `None` as soon as the beams left cannot
+    /// reach that many.
+    pub fn strict_hits_reaching(
+        &self,
+        scan: &Scan,
+        map_from_laser: &Pose2,
+        min_hits: usize,
+    ) -> Option<usize> {
+        let laser = Point2::from(map_from_laser.translation.vector);
+        if !self.laser_may_stand(&laser) {
+            return (min_hits == 0).then_some(0);
+        }
+        let beams = scan.len();
+        let mut hits = 0;
+        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
+            if hits + (beams - i) < min_hits {
+                return None;
+            }
+            let Some(r) = scan.valid_range(i) else {
+                continue;
+            };
+            hits += usize::from(self.hit(&(laser + direction * r)) == Hit::Strict);
+        }
+        (hits >= min_hits).then_some(hits)
+    }
+
     /// The share of `endpoints` (laser frame) that `map_from_laser` places within `distance_m` of an
     /// occupied cell, 0 when the laser may not stand there: a tolerant score of an unrefined pose,
     /// whose endpoints sit a few centimetres to decimetres off the walls. No sphere tracing, no trig.
@@ -1008,6 +1035,43 @@ mod tests {
                 }
                 None => {
                     assert!(full.strict_score < threshold, "{full:?} {threshold}");
+                    missed += 1;
+                }
+            }
+        }
+        assert!(reached > 20 && missed > 20, "{reached} {missed}");
+    }
+
+    #[test]
+    fn strict_hits_reaching_a_count_are_the_strict_bounds_numerator_exactly_when_they_do() {
+        let grid = room();
+        let verifier = Verifier::new(&grid, VerifyConfig::default()).unwrap();
+        let mut scan = simulate(&grid, &pose2(6.5, 2.2, 0.3));
+        // Some beams without a return: the count is over the valid ones.
+        for r in scan.ranges_m.iter_mut().step_by(7) {
+            *r = f32::NAN;
+        }
+        let valid = (0..scan.len())
+            .filter(|&i| scan.valid_range(i).is_some())
+            .count();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(19);
+        let (mut reached, mut missed) = (0, 0);
+        for _ in 0..300 {
+            let pose = random_pose_around_the_room(&mut rng);
+            let hits = (verifier.score_bounds(&scan, &pose).1 * valid as f64).round() as usize;
+            // Around the count, on both sides and at it.
+            let min_hits = match rng.random_range(0..3) {
+                0 => hits,
+                _ => (hits as i64 + rng.random_range(-20..20)).max(0) as usize,
+            };
+            match verifier.strict_hits_reaching(&scan, &pose, min_hits) {
+                Some(count) => {
+                    assert_eq!(count, hits);
+                    assert!(hits >= min_hits);
+                    reached += 1;
+                }
+                None => {
+                    assert!(hits < min_hits, "{hits} {min_hits}");
                     missed += 1;
                 }
             }
