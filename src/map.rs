@@ -256,6 +256,8 @@ pub struct DistanceField {
     resolution_m: f64,
     /// `1 / resolution_m`, for [`axis_cell`].
     inverse_resolution: f64,
+    /// [`axis_cell`]'s limits of the product for `width` and `height`.
+    product_limits: [f64; 2],
     map_from_grid: Pose2,
     /// Whether `map_from_grid` has no yaw (most maps), so that a point's grid coordinates are a
     /// subtraction: the inverse rotation by exactly 1 + 0i gives the same values (up to the sign
@@ -307,6 +309,7 @@ impl DistanceField {
             height: h,
             resolution_m: grid.resolution_m,
             inverse_resolution: 1.0 / grid.resolution_m,
+            product_limits: [w, h].map(product_limit),
             map_from_grid: grid.map_from_grid,
             unrotated: grid.map_from_grid.rotation.re == 1.0
                 && grid.map_from_grid.rotation.im == 0.0,
@@ -328,15 +331,42 @@ impl DistanceField {
     /// The row-major index of the cell holding a map-frame point (that of
     /// [`distances_m`](Self::distances_m) and of the grid's cells), or `None` outside the grid.
     pub fn index_of(&self, p_map: &Point2<f64>) -> Option<usize> {
-        // The same answers, the fast path 0.977-0.978x (per-query ratio medians in one process, on
-        // against off, two runs, 2026-12-24).
+        // Without yaw, a subtraction (see `unrotated`): the same answers, the fast path
+        // 0.977-0.978x (per-query ratio medians in one process, on against off, two runs,
+        // 2026-12-24).
         let p = if self.unrotated {
             p_map - self.map_from_grid.translation.vector
         } else {
             self.map_from_grid.inverse_transform_point(p_map)
         };
-        let col = axis_cell(p.x, self.resolution_m, self.inverse_resolution, self.width)?;
-        let row = axis_cell(p.y, self.resolution_m, self.inverse_resolution, self.height)?;
+        // Both axes' products at once, one branch for the common case (both in the grid, away
+        // from a cell border); `axis_cell` decides the rest. The same cells, the fast path 0.988x
+        // (per-query ratio medians in one process, on against off, two runs, 2026-12-24).
+        let [col_limit, row_limit] = self.product_limits;
+        let (col, row) = (p.x * self.inverse_resolution, p.y * self.inverse_resolution);
+        if col >= 0.0 && col < col_limit && row >= 0.0 && row < row_limit {
+            // SAFETY: in [0, 2^30), so the truncations are representable.
+            let (whole_col, whole_row) =
+                unsafe { (col.to_int_unchecked::<i64>(), row.to_int_unchecked::<i64>()) };
+            let away = |x: f64, whole: i64| (1e-6..=1.0 - 1e-6).contains(&(x - whole as f64));
+            if away(col, whole_col) && away(row, whole_row) {
+                return Some(whole_row as usize * self.width + whole_col as usize);
+            }
+        }
+        let col = axis_cell(
+            p.x,
+            self.resolution_m,
+            self.inverse_resolution,
+            self.width,
+            col_limit,
+        )?;
+        let row = axis_cell(
+            p.y,
+            self.resolution_m,
+            self.inverse_resolution,
+            self.height,
+            row_limit,
+        )?;
         Some(row * self.width + col)
     }
 
@@ -351,21 +381,33 @@ impl DistanceField {
 /// `OccupancyGrid::world_to_cell`), `None` otherwise, bit for bit, but from the product by
 /// `inverse` (1 / resolution) wherever that cannot differ: sphere tracing chains these reads, and
 /// the division's latency was a fifth of each step. The product is within a few ulps of the
-/// quotient, so when it lies more than 1e-6 from a whole number (and below 2^30) the two have the
-/// same floor and the same side of 0 and `count`; the quotient decides the rest.
-#[inline]
-fn axis_cell(x: f64, resolution: f64, inverse: f64, count: usize) -> Option<usize> {
+/// quotient, so when it lies more than 1e-6 from a whole number and in `[0, product_limit)`
+/// (`product_limit(count)`: `count`, at most 2^30) the two have the same floor and the same side
+/// of 0 and `count`; the quotient decides the rest.
+#[inline(always)]
+fn axis_cell(
+    x: f64,
+    resolution: f64,
+    inverse: f64,
+    count: usize,
+    product_limit: f64,
+) -> Option<usize> {
     let product = x * inverse;
-    // Truncated through `i64`: its saturating conversion is about 5 instructions and the way back
-    // one, where `usize`'s were a dozen, on every endpoint and tracing step. A negative product
-    // has a negative or zero fraction, which the test below refuses, as it refused `usize`'s zero.
-    let whole = product as i64;
-    let fraction = product - whole as f64;
-    if (1e-6..=1.0 - 1e-6).contains(&fraction) && (whole as u64) < count.min(1 << 30) as u64 {
-        return Some(whole as usize);
+    if product >= 0.0 && product < product_limit {
+        // SAFETY: in [0, 2^30), so the truncation is representable.
+        let whole = unsafe { product.to_int_unchecked::<i64>() };
+        let fraction = product - whole as f64;
+        if (1e-6..=1.0 - 1e-6).contains(&fraction) {
+            return Some(whole as usize);
+        }
     }
     let quotient = x / resolution;
     (quotient >= 0.0 && quotient < count as f64).then_some(quotient as usize)
+}
+
+/// [`axis_cell`]'s limit of the product for `count` cells.
+fn product_limit(count: usize) -> f64 {
+    count.min(1 << 30) as f64
 }
 
 /// Working memory of [`distance_transform_1d`], reused across lines.
@@ -459,7 +501,7 @@ mod tests {
                     _ => rng.random_range(-1.0..count as f64 * resolution + 1.0),
                 };
                 assert_eq!(
-                    axis_cell(x, resolution, inverse, count),
+                    axis_cell(x, resolution, inverse, count, product_limit(count)),
                     quotient_cell(x),
                     "{x}"
                 );
@@ -478,7 +520,7 @@ mod tests {
                 -1e-300,
             ] {
                 assert_eq!(
-                    axis_cell(x, resolution, inverse, count),
+                    axis_cell(x, resolution, inverse, count, product_limit(count)),
                     quotient_cell(x),
                     "{x}"
                 );
