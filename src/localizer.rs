@@ -886,7 +886,8 @@ impl MapIndex {
         let hits_reaching =
             |p: &Pose2, min_hits: usize| self.verifier.strict_hits_reaching(scan, p, min_hits);
         let mut pose = best.map_from_laser;
-        let mut hits = hits_reaching(&pose, 0)?;
+        // Every count reaches 0.
+        let mut hits = hits_reaching(&pose, 0).unwrap_or(0);
         for (step_m, step_rad) in [(0.05, 0.5f64.to_radians()), (0.025, 0.25f64.to_radians())] {
             // The move that led here: its opposite leads back to a pose the climb left for a higher
             // bound, so it is not evaluated again.

@@ -13,6 +13,7 @@ use crate::map::{CellState, DistanceField, OccupancyGrid};
 use crate::scan::Scan;
 use nalgebra::{Point2, Vector2};
 use serde::{Deserialize, Serialize};
+use std::ops::ControlFlow;
 
 /// Phases of [`Verifier::trace_next`]: a full score traces the beams in this many interleaved
 /// shares. Of the 3391 full scores the fast path's lazy verification took on the cases' 396
@@ -365,26 +366,42 @@ impl Verifier {
         laser_in_free_space: bool,
     ) -> ScoreProgress {
         let c = &self.config;
-        let laser = Point2::from(map_from_laser.translation.vector);
         let mut progress = ScoreProgress {
             laser_in_free_space,
             ..ScoreProgress::default()
         };
-        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
-            let Some(r) = scan.valid_range(i) else {
-                continue;
-            };
+        let _ = self.visit_endpoint_hits(scan, map_from_laser, |_, r, hit| {
             progress.valid += 1;
             // Counted without a branch on the kind of hit (a coin toss per beam): a strict hit
             // counts in both, a hit near unknown cells in `hits` only.
-            let hit = self.hit(&(laser + direction * r));
             progress.strict_hits += usize::from(hit == Hit::Strict);
             progress.hits += usize::from(hit != Hit::Miss);
             if r <= c.max_check_range_m && r > c.through_wall_margin_m {
                 progress.checked += 1;
             }
-        }
+            ControlFlow::Continue(())
+        });
         progress
+    }
+
+    /// Calls `visit` with each valid beam of `scan` (its index and range) and the kind of hit its
+    /// endpoint is at `map_from_laser`, until it breaks: what the endpoint counts read. A loop
+    /// around `visit` rather than an iterator, which took 1 % more of the fast path's
+    /// instructions (callgrind, the shipped sample).
+    fn visit_endpoint_hits(
+        &self,
+        scan: &Scan,
+        map_from_laser: &Pose2,
+        mut visit: impl FnMut(usize, f64, Hit) -> ControlFlow<()>,
+    ) -> ControlFlow<()> {
+        let laser = Point2::from(map_from_laser.translation.vector);
+        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
+            let Some(r) = scan.valid_range(i) else {
+                continue;
+            };
+            visit(i, r, self.hit(&(laser + direction * r)))?;
+        }
+        ControlFlow::Continue(())
     }
 
     /// Traces the next of the [`TRACE_PHASES`] interleaved shares of the beams (beam `i` in phase
@@ -524,16 +541,15 @@ impl Verifier {
         }
         let beams = scan.len();
         let mut hits = 0;
-        for (i, direction) in beam_directions(scan, heading(map_from_laser)) {
+        let counted = self.visit_endpoint_hits(scan, map_from_laser, |i, _, hit| {
+            // Beams `i..` may all hit: `hits` cannot end higher than this.
             if hits + (beams - i) < min_hits {
-                return None;
+                return ControlFlow::Break(());
             }
-            let Some(r) = scan.valid_range(i) else {
-                continue;
-            };
-            hits += usize::from(self.hit(&(laser + direction * r)) == Hit::Strict);
-        }
-        (hits >= min_hits).then_some(hits)
+            hits += usize::from(hit == Hit::Strict);
+            ControlFlow::Continue(())
+        });
+        (counted.is_continue() && hits >= min_hits).then_some(hits)
     }
 
     /// The share of `endpoints` (laser frame) that `map_from_laser` places within `distance_m` of an
