@@ -438,6 +438,11 @@ fn best_of(a: Option<Node>, b: Option<Node>) -> Option<Node> {
     }
 }
 
+/// Coarsest-level nodes of one row scored together (see [`BnbMatcher::score_shifted`]): with the
+/// children scored together, 0.82x the search's time against their 0.84x alone (2026-12-24); runs
+/// of 8 or 16 were no faster than 4 (0.83x both).
+const COARSE_RUN: usize = 4;
+
 /// Everything one search needs besides the matcher.
 struct SearchSpace {
     /// Per heading, the integer cell offsets of the rotated points from the origin cell.
@@ -734,6 +739,24 @@ impl BnbMatcher {
                 let mut row = space.row_min;
                 while row <= space.row_max {
                     let mut col = space.col_min;
+                    while col + (COARSE_RUN as i32 - 1) * step <= space.col_max {
+                        let shifts: [(i32, i32); COARSE_RUN] =
+                            std::array::from_fn(|k| (k as i32 * step, 0));
+                        let scores = self.score_shifted(&space, top_level, h, (col, row), shifts);
+                        for (score, (dc, _)) in scores.into_iter().zip(shifts) {
+                            if score >= space.threshold_sum {
+                                nodes.push(Node {
+                                    score,
+                                    heading: h as u32,
+                                    col: col + dc,
+                                    row,
+                                    level: top_level as u8,
+                                });
+                            }
+                        }
+                        col += COARSE_RUN as i32 * step;
+                    }
+                    // The rest of the row, one at a time.
                     while col <= space.col_max {
                         let score = self.score(&space, top_level, h, col, row);
                         if score >= space.threshold_sum {
@@ -994,6 +1017,63 @@ impl BnbMatcher {
         }
     }
 
+    /// The sums of [`score`](Self::score) for the `N` nodes at `level` whose origins are `(col, row)`
+    /// shifted by each of `shifts` (cells, none negative), in one pass over the points: a point's
+    /// `N` cells are read together, near each other in the grid and so in few cache lines, where
+    /// `N` passes read each line again after the other points' lines may have pushed it out.
+    ///
+    /// The four children of a node scored this way, against one at a time (2026-12-24, the search
+    /// alone from no initial bound on every 2nd query of the two cases, one thread, alternated query
+    /// by query in one process, every candidate and node and leaf count the same): 0.84x the time
+    /// (Intel 0.85x, ACES 0.84x), with the nodes whose points fall partly outside the grid scored
+    /// together too; with the coarsest level's runs of [`COARSE_RUN`] as well, 0.82x. On every 20th
+    /// localizable query of three corrected logs the same way, both together: the Infinite
+    /// Corridor 0.90x (its large grids miss the cache more), csail 0.84x, freiburg-079 0.77x.
+    #[inline]
+    fn score_shifted<const N: usize>(
+        &self,
+        space: &SearchSpace,
+        level: usize,
+        heading: usize,
+        (col, row): (i32, i32),
+        shifts: [(i32, i32); N],
+    ) -> [u64; N] {
+        let grid = &self.levels[level];
+        let [x0, x1, y0, y1] = space.bounds[heading];
+        let (x, y) = (col + grid.offset, row + grid.offset);
+        let (w, h) = (grid.width as i32, grid.height as i32);
+        let reach_x = shifts.iter().map(|s| s.0).max().unwrap_or(0);
+        let reach_y = shifts.iter().map(|s| s.1).max().unwrap_or(0);
+        let linear = shifts.map(|(dc, dr)| (dr * w + dc) as usize);
+        let mut sums = [0u64; N];
+        if x + x0 >= 0 && y + y0 >= 0 && x + reach_x + x1 < w && y + reach_y + y1 < h {
+            // Every point of every node lands inside the stored grid.
+            let base = y * w + x;
+            for &o in &space.linear[level * space.offsets.len() + heading] {
+                let i = (base + o) as usize;
+                for (sum, &shift) in sums.iter_mut().zip(&linear) {
+                    *sum += grid.data[i + shift] as u64;
+                }
+            }
+        } else {
+            let outside = self.outside;
+            for &(dx, dy) in &space.offsets[heading] {
+                let (gx, gy) = (x + dx, y + dy);
+                if gx >= 0 && gy >= 0 && gx + reach_x < w && gy + reach_y < h {
+                    let i = (gy * w + gx) as usize;
+                    for (sum, &shift) in sums.iter_mut().zip(&linear) {
+                        *sum += grid.data[i + shift] as u64;
+                    }
+                } else {
+                    for (sum, (dc, dr)) in sums.iter_mut().zip(shifts) {
+                        *sum += grid.get(col + dx + dc, row + dy + dr, outside) as u64;
+                    }
+                }
+            }
+        }
+        sums
+    }
+
     /// One parallel traversal of the tree from the sorted coarse nodes; `bound` is the runner-up
     /// floor, raised as better leaves are found.
     fn traverse(&self, space: &SearchSpace, coarse: &[Node], bound: &AtomicU64) -> Local {
@@ -1023,24 +1103,43 @@ impl BnbMatcher {
         let half = 1i32 << level;
         let mut children = [node; 4];
         let mut count = 0;
-        for (dc, dr) in [(0, 0), (half, 0), (0, half), (half, half)] {
-            let (col, row) = (node.col + dc, node.row + dr);
-            if col > space.col_max || row > space.row_max {
-                continue;
+        let shifts = [(0, 0), (half, 0), (0, half), (half, half)];
+        if node.col + half <= space.col_max && node.row + half <= space.row_max {
+            let (origin, heading) = ((node.col, node.row), node.heading as usize);
+            let scores = self.score_shifted(space, level as usize, heading, origin, shifts);
+            for (k, (score, (dc, dr))) in scores.into_iter().zip(shifts).enumerate() {
+                children[k] = Node {
+                    score,
+                    heading: node.heading,
+                    col: node.col + dc,
+                    row: node.row + dr,
+                    level,
+                };
             }
-            let mut child = Node {
-                score: 0,
-                heading: node.heading,
-                col,
-                row,
-                level,
-            };
-            child.score = self.score(space, level as usize, node.heading as usize, col, row);
+            count = 4;
             if level == 0 {
-                st.leaves_scored += 1;
+                st.leaves_scored += 4;
             }
-            children[count] = child;
-            count += 1;
+        } else {
+            // At the window's far edges: only the children inside it.
+            for (dc, dr) in shifts {
+                let (col, row) = (node.col + dc, node.row + dr);
+                if col > space.col_max || row > space.row_max {
+                    continue;
+                }
+                let score = self.score(space, level as usize, node.heading as usize, col, row);
+                children[count] = Node {
+                    score,
+                    heading: node.heading,
+                    col,
+                    row,
+                    level,
+                };
+                count += 1;
+                if level == 0 {
+                    st.leaves_scored += 1;
+                }
+            }
         }
         let children = &mut children[..count];
         children.sort_unstable_by_key(Node::key);
@@ -1093,6 +1192,83 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn nodes_scored_together_have_the_sums_of_nodes_scored_alone() {
+        use crate::map::{FREE, OCCUPIED, UNKNOWN};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (w, h) = (70usize, 45usize);
+        let cells: Vec<i8> = (0..w * h)
+            .map(|_| match rng.random_range(0..10) {
+                0..=1 => OCCUPIED,
+                2 => UNKNOWN,
+                _ => FREE,
+            })
+            .collect();
+        let grid = OccupancyGrid::new(w, h, 0.05, Pose2::identity(), cells).unwrap();
+        let config = BnbConfig {
+            branch_and_bound_depth: 5,
+            point_subsample_m: 0.0,
+            ..BnbConfig::default()
+        };
+        let matcher = BnbMatcher::new(&grid, &config).unwrap();
+        // Ranges up to 3 m: from most origins some points land outside the 3.5 x 2.25 m grid
+        // (the per-point edge path), from some none do (the linear path).
+        let ranges: Vec<f32> = (0..90).map(|_| rng.random_range(0.2..1.5f32)).collect();
+        let scan = Scan {
+            stamp_s: 0.0,
+            angle_min_rad: -PI / 2.0,
+            angle_increment_rad: PI / 89.0,
+            range_min_m: 0.1,
+            range_max_m: 10.0,
+            ranges_m: ranges,
+        };
+        let (space, status) = matcher.prepare(&scan, &Point2::new(1.75, 1.1), None);
+        assert_eq!(status, None);
+        let (mut linear, mut edge) = (0, 0);
+        for level in 0..matcher.levels.len() {
+            let half = 1i32 << level.saturating_sub(1);
+            let step = 1i32 << level;
+            for heading in (0..space.offsets.len()).step_by(7) {
+                for row in -step..h as i32 + step {
+                    for col in -step..w as i32 + step {
+                        let alone = |(dc, dr): (i32, i32)| {
+                            matcher.score(&space, level, heading, col + dc, row + dr)
+                        };
+                        let children = [(0, 0), (half, 0), (0, half), (half, half)];
+                        let together =
+                            matcher.score_shifted(&space, level, heading, (col, row), children);
+                        assert_eq!(
+                            together,
+                            children.map(alone),
+                            "level {level} ({col}, {row})"
+                        );
+                        let run: [(i32, i32); COARSE_RUN] =
+                            std::array::from_fn(|k| (k as i32 * step, 0));
+                        let together =
+                            matcher.score_shifted(&space, level, heading, (col, row), run);
+                        assert_eq!(together, run.map(alone), "level {level} ({col}, {row}) run");
+                        let g = &matcher.levels[level];
+                        let [x0, x1, y0, y1] = space.bounds[heading];
+                        let (x, y) = (col + g.offset, row + g.offset);
+                        let inside = x + x0 >= 0
+                            && y + y0 >= 0
+                            && x + half + x1 < g.width as i32
+                            && y + half + y1 < g.height as i32;
+                        if inside {
+                            linear += 1
+                        } else {
+                            edge += 1
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            linear > 100 && edge > 100,
+            "both paths: {linear} linear, {edge} edge"
+        );
     }
 
     #[test]
