@@ -339,6 +339,11 @@ impl BnbResult {
 /// One precomputed grid of Hess et al. eq. (14): the value at `(x, y)` is the max of the likelihood
 /// grid over `[x, x + w) x [y, y + w)`. It is stored for `x` in `[-(w-1), width)` (and likewise `y`),
 /// the only origins whose window touches the map; every other origin reads `outside`.
+///
+/// One grid per level, not the levels of an origin side by side (so that a node's children would
+/// read the cache lines of its own score): interleaved, the search took 1.15x the time on the
+/// Intel case and 1.98x on ACES (2026-12-24, alternated in one process). A scan's neighbouring
+/// points fall in neighbouring cells, and one level's row shares its cache lines between them.
 #[derive(Debug, Clone)]
 struct PoolGrid {
     offset: i32,
