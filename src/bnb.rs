@@ -443,11 +443,6 @@ fn best_of(a: Option<Node>, b: Option<Node>) -> Option<Node> {
     }
 }
 
-/// Coarsest-level nodes of one row scored together (see [`BnbMatcher::score_shifted`]): with the
-/// children scored together, 0.82x the search's time against their 0.84x alone (2026-12-24); runs
-/// of 8 or 16 were no faster than 4 (0.83x both).
-const COARSE_RUN: usize = 4;
-
 /// Everything one search needs besides the matcher.
 struct SearchSpace {
     /// Per heading, the integer cell offsets of the rotated points from the origin cell.
@@ -744,24 +739,6 @@ impl BnbMatcher {
                 let mut row = space.row_min;
                 while row <= space.row_max {
                     let mut col = space.col_min;
-                    while col + (COARSE_RUN as i32 - 1) * step <= space.col_max {
-                        let shifts: [(i32, i32); COARSE_RUN] =
-                            std::array::from_fn(|k| (k as i32 * step, 0));
-                        let scores = self.score_shifted(&space, top_level, h, (col, row), shifts);
-                        for (score, (dc, _)) in scores.into_iter().zip(shifts) {
-                            if score >= space.threshold_sum {
-                                nodes.push(Node {
-                                    score,
-                                    heading: h as u32,
-                                    col: col + dc,
-                                    row,
-                                    level: top_level as u8,
-                                });
-                            }
-                        }
-                        col += COARSE_RUN as i32 * step;
-                    }
-                    // The rest of the row, one at a time.
                     while col <= space.col_max {
                         let score = self.score(&space, top_level, h, col, row);
                         if score >= space.threshold_sum {
@@ -1028,12 +1005,15 @@ impl BnbMatcher {
     /// `N` passes read each line again after the other points' lines may have pushed it out.
     ///
     /// The four children of a node scored this way, against one at a time (2026-12-24, the search
-    /// alone from no initial bound on every 2nd query of the two cases, one thread, alternated query
-    /// by query in one process, every candidate and node and leaf count the same): 0.84x the time
-    /// (Intel 0.85x, ACES 0.84x), with the nodes whose points fall partly outside the grid scored
-    /// together too; with the coarsest level's runs of [`COARSE_RUN`] as well, 0.82x. On every 20th
-    /// localizable query of three corrected logs the same way, both together: the Infinite
-    /// Corridor 0.90x (its large grids miss the cache more), csail 0.84x, freiburg-079 0.77x.
+    /// alone from no initial bound, one thread, alternated query by query in one process, every
+    /// candidate and node and leaf count the same), the nodes whose points fall partly outside the
+    /// grid scored together too: 0.84x the time on every 2nd query of the two cases (Intel 0.85x,
+    /// ACES 0.84x); on every 20th query of four corrected logs 0.91x (Infinite Corridor), 0.90x
+    /// (csail), 0.84x (freiburg-079) and 0.93x (4 queries of freiburg-campus).
+    ///
+    /// The coarsest level's nodes in runs of four along a row this way too: a further 0.97x on the
+    /// cases, but 1.04x on the corridor and 1.76x on the campus (against none fused there), whose
+    /// rows are 5.5 thousand cells long. Not taken.
     #[inline]
     fn score_shifted<const N: usize>(
         &self,
@@ -1249,8 +1229,8 @@ mod tests {
                             children.map(alone),
                             "level {level} ({col}, {row})"
                         );
-                        let run: [(i32, i32); COARSE_RUN] =
-                            std::array::from_fn(|k| (k as i32 * step, 0));
+                        // A wider shape too: a run along the row, as the coarse level was tried.
+                        let run: [(i32, i32); 4] = std::array::from_fn(|k| (k as i32 * step, 0));
                         let together =
                             matcher.score_shifted(&space, level, heading, (col, row), run);
                         assert_eq!(together, run.map(alone), "level {level} ({col}, {row}) run");
