@@ -1012,8 +1012,8 @@ impl BnbMatcher {
     /// (csail), 0.84x (freiburg-079) and 0.93x (4 queries of freiburg-campus).
     ///
     /// The coarsest level's nodes in runs of four along a row this way too: a further 0.97x on the
-    /// cases, but 1.04x on the corridor and 1.76x on the campus (against none fused there), whose
-    /// rows are 5.5 thousand cells long. Not taken.
+    /// cases, but 1.04x on the corridor and 1.76x on the campus (against none fused there; its
+    /// rows are 5.5 thousand cells long, but why the runs lose there was not found). Not taken.
     #[inline]
     fn score_shifted<const N: usize>(
         &self,
