@@ -1198,7 +1198,7 @@ mod tests {
             ..BnbConfig::default()
         };
         let matcher = BnbMatcher::new(&grid, &config).unwrap();
-        // Ranges up to 3 m: from most origins some points land outside the 3.5 x 2.25 m grid
+        // Ranges of 0.2-1.5 m: from most origins some points land outside the 3.5 x 2.25 m grid
         // (the per-point edge path), from some none do (the linear path).
         let ranges: Vec<f32> = (0..90).map(|_| rng.random_range(0.2..1.5f32)).collect();
         let scan = Scan {
