@@ -978,6 +978,11 @@ impl BnbMatcher {
     /// `--method bnb` run over the ACES case's queries, indexing included. Stopping a sum once the points left cannot lift it to the floor (checked
     /// every 16 points; the same candidates) fired for 33-75 % of the nodes per level but skipped
     /// only 7-18 points of each, and the search took the same time (1.02x, 2026-12-17).
+    ///
+    /// [`score_shifted`](Self::score_shifted) with the one shift `(0, 0)` computes the same sum.
+    /// This one-node loop stays apart from it: it is the reference the unit test checks the shifted
+    /// sums against, and the one-shift call is no faster (2026-12-24, alternated by query, the
+    /// search alone: 1.006x Intel case, 1.018x ACES case, 0.987x 4 freiburg-campus queries).
     #[inline]
     fn score(&self, space: &SearchSpace, level: usize, heading: usize, col: i32, row: i32) -> u64 {
         let grid = &self.levels[level];
