@@ -595,6 +595,7 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
             command: command_line(),
             selection,
             threads: args.threads,
+            machine: cifloc::eval::machine::describe(),
             notes: args.note.clone(),
         };
         report::write_outputs(out, &buildings, &context, &sections)?;

@@ -9,6 +9,7 @@
 pub mod cases;
 pub mod figures;
 pub mod ground_truth;
+pub mod machine;
 pub mod mcl_compare;
 pub mod report;
 pub mod run;

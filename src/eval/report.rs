@@ -30,6 +30,8 @@ pub struct ReportContext {
     pub selection: Selection,
     /// Worker threads of the localization (time figures are per query on one thread only if 1).
     pub threads: Option<usize>,
+    /// The processor the run was timed on ([`super::machine::describe`]); `None` when unknown.
+    pub machine: Option<String>,
     /// Free text about the machine and the run (e.g. that it was shared).
     pub notes: Vec<String>,
 }
@@ -354,6 +356,12 @@ pub fn report_markdown(
             let _ = writeln!(md, " Localization ran on {n} worker threads: queries competed for cores, so times are inflated.");
         }
         None => md.push_str(" Localization used all cores: queries competed for them, so times are inflated.\n"),
+    }
+    if let Some(machine) = &context.machine {
+        let _ = writeln!(
+            md,
+            "\nTimed on: {machine}. Times per query depend on the processor: compare runs on the same one."
+        );
     }
     for note in &context.notes {
         let _ = writeln!(md, "\n{note}");

@@ -116,6 +116,7 @@ fn report_for_a_small_case_has_its_files_and_one_mark_per_query() {
             command: "localize-scan eval --case ../shared/data/cases/intel".into(),
             selection,
             threads: Some(1),
+            machine: Some("Test CPU (family 1, model 2), 2 logical CPUs, L3 1024K".into()),
             notes: vec![],
         },
         std::slice::from_ref(&extra),
@@ -123,6 +124,10 @@ fn report_for_a_small_case_has_its_files_and_one_mark_per_query() {
     .unwrap();
     let report = std::fs::read_to_string(out.path().join("REPORT.md")).unwrap();
     assert!(report.contains("## Comparison with MCL"), "{report}");
+    assert!(
+        report.contains("Timed on: Test CPU (family 1, model 2), 2 logical CPUs, L3 1024K."),
+        "{report}"
+    );
     assert!(report.contains("| case intel | cif | 8 |"), "{report}");
     for file in ["results.jsonl", "summary.json", "case-intel-cif.tum"] {
         assert!(out.path().join(file).is_file(), "{file}");
