@@ -40,7 +40,7 @@
 
 use crate::error::ConfigError;
 use crate::geometry::{floor_i64, pose2, voxel_filter, Pose2};
-use crate::map::{Cell, CellState, OccupancyGrid};
+use crate::map::{Cell, CellState, DistanceField, OccupancyGrid};
 use crate::scan::Scan;
 use nalgebra::Point2;
 use rayon::prelude::*;
@@ -579,10 +579,20 @@ impl BnbMatcher {
     /// field rather than Cartographer's raw submap probabilities, because our map is a thresholded
     /// trinary image: without blur a half-cell offset would drop a wall point from 1 to the floor.
     pub fn new(grid: &OccupancyGrid, config: &BnbConfig) -> Result<BnbMatcher, ConfigError> {
+        Self::with_field(grid, &grid.distance_field(), config)
+    }
+
+    /// [`BnbMatcher::new`] with `grid`'s distance field already computed (`grid.distance_field()`),
+    /// which the map index shares between the parts it builds.
+    pub(crate) fn with_field(
+        grid: &OccupancyGrid,
+        field: &DistanceField,
+        config: &BnbConfig,
+    ) -> Result<BnbMatcher, ConfigError> {
         config.validate()?;
+        debug_assert_eq!(field.distances_m().len(), grid.cells().len());
         let quantise =
             |p: f64| (p.clamp(0.0, 1.0) * PROBABILITY_SCALE as f64).round() as Likelihood;
-        let field = grid.distance_field();
         let inv_two_sigma2 = 1.0 / (2.0 * config.blur_sigma_m * config.blur_sigma_m);
         let base: Vec<Likelihood> = grid
             .cells()

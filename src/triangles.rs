@@ -436,15 +436,20 @@ impl PairIndex {
                 index.bins.of(p.relative_rad[1] as f64),
             ) + base_bin(p.base_rad as f64)
         };
-        pairs.sort_by(|a, b| key(a).cmp(&key(b)).then(a.ends.cmp(&b.ends)));
+        // Each pair's bucket computed once, not at every comparison of the sort (there it was
+        // 12 % of freiburg-campus's one-thread index build). The ends are distinct, so the
+        // unstable sort gives the one order of `(bucket, ends)`.
+        let mut keyed: Vec<(usize, MapPair)> = pairs.drain(..).map(|p| (key(&p), p)).collect();
+        keyed.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.ends.cmp(&b.1.ends)));
         let buckets = cells * bins.count * bins.count * BASE_BINS;
         let mut starts = vec![0u32; buckets + 1];
-        for p in &pairs {
-            starts[key(p) + 1] += 1;
+        for &(bucket, _) in &keyed {
+            starts[bucket + 1] += 1;
         }
         for b in 0..buckets {
             starts[b + 1] += starts[b];
         }
+        pairs.extend(keyed.into_iter().map(|(_, p)| p));
         pairs.shrink_to_fit();
         index.pairs = pairs;
         index.starts = starts;
@@ -705,15 +710,38 @@ impl MapFeatures {
         extractor: &CifExtractor,
         config: &TriangleConfig,
     ) -> Result<Self, ConfigError> {
-        config.validate()?;
         let start = Instant::now();
-        let field = grid.distance_field();
-        let (viewpoints, spacing_m) = viewpoints(grid, &field, config);
+        Self::build_with_field(
+            grid,
+            &grid.distance_field(),
+            resampler,
+            detector,
+            extractor,
+            config,
+            start,
+        )
+    }
+
+    /// [`MapFeatures::build`] with `grid`'s distance field already computed
+    /// (`grid.distance_field()`), which the map index shares between the parts it builds; the
+    /// build's time is counted from `start`.
+    pub(crate) fn build_with_field(
+        grid: &OccupancyGrid,
+        field: &DistanceField,
+        resampler: &Resampler,
+        detector: &KeypointDetector,
+        extractor: &CifExtractor,
+        config: &TriangleConfig,
+        start: Instant,
+    ) -> Result<Self, ConfigError> {
+        config.validate()?;
+        debug_assert_eq!(field.distances_m().len(), grid.cells().len());
+        let (viewpoints, spacing_m) = viewpoints(grid, field, config);
         let per_view: Vec<Vec<Observation>> = viewpoints
             .par_iter()
             .enumerate()
             .map(|(v, origin)| {
-                let scan = virtual_scan(grid, &field, origin, config);
+                let scan = virtual_scan(grid, field, origin, config);
                 let polylines = resampler.resample(&scan);
                 let keypoints = detector.detect(&polylines);
                 extractor
@@ -867,7 +895,8 @@ impl MapFeatures {
                 Some((tri, [sides[0], sides[1], bin, sides[2]]))
             })
             .collect();
-        triangles.sort_by(|a, b| a.1.cmp(&b.1).then(a.0.vertices.cmp(&b.0.vertices)));
+        // The vertex triples are distinct, so the unstable sort gives the one order.
+        triangles.sort_unstable_by(|a, b| a.1.cmp(&b.1).then(a.0.vertices.cmp(&b.0.vertices)));
         let runs = TriangleRuns::new(&triangles.iter().map(|(_, k)| *k).collect::<Vec<_>>(), bins);
         let third_cells: Vec<i32> = triangles.iter().map(|(_, k)| k[3]).collect();
         let direction_codes: Vec<[u8; 2]> = triangles
@@ -2001,7 +2030,8 @@ fn cluster(
     (hypotheses, count)
 }
 
-/// Fx-style hasher for small integer keys (the clustering's cell coordinates): one multiply per word.
+/// Fx-style hasher for small integer keys (the clustering's and the merge's cell coordinates): one
+/// multiply per word.
 #[derive(Default)]
 struct CellHasher(u64);
 
@@ -2200,7 +2230,10 @@ fn merge(
     let r = c.merge_radius_m.max(1e-6);
     let r2 = r * r;
     let key = |p: &Point2<f64>| ((p.x / r).floor() as i64, (p.y / r).floor() as i64);
-    let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+    // Looked up for every observation twice (its support, then as a seed): the integer hasher
+    // instead of SipHash. Only looked up, never iterated, so the hasher cannot change the result.
+    let mut grid: HashMap<(i64, i64), Vec<usize>, BuildHasherDefault<CellHasher>> =
+        HashMap::default();
     for (i, o) in obs.iter().enumerate() {
         grid.entry(key(&o.position_m)).or_default().push(i);
     }
