@@ -412,6 +412,82 @@ fn build_pyramid(
     levels
 }
 
+/// The coarsest level's values (as [`PoolGrid::get`] reads them, `outside` included) over the
+/// grid padded by `reach` cells on every side, with the columns split by their phase modulo the
+/// coarse step: `data[(phase * rows + y) * row_len + i]` is the value at column `x_min + i * step +
+/// phase`, row `y_min + y`. The coarse nodes of a row lie `step` columns apart, so one scan point's
+/// values for a whole row of them are one contiguous run here, and a row's scores are sums of runs
+/// that the compiler vectorizes, instead of a scalar read per point and node.
+///
+/// The same candidates, nodes and leaves for every query. Timed against the node-by-node scores
+/// (2026-12-25, znver1, the search alone from no initial bound, alternated query by query in one
+/// process): 0.795x the time on every 25th query of the Infinite Corridor, 0.91x on the ACES case,
+/// 0.94x on freiburg-079, 0.97x on the Intel case, 1.05x on csail (9 queries); 0.93x over all 172.
+/// The long rows of the large maps gain most, and those maps' searches are `auto`'s slowest.
+#[derive(Debug, Clone)]
+struct CoarsePhases {
+    step: i32,
+    /// How far a point may land from its node's origin [cells] and still be read from here.
+    reach: i32,
+    x_min: i32,
+    y_min: i32,
+    rows: usize,
+    row_len: usize,
+    data: Vec<Likelihood>,
+}
+
+impl CoarsePhases {
+    fn new(
+        top: &PoolGrid,
+        step: i32,
+        width: usize,
+        height: usize,
+        reach: i32,
+        outside: Likelihood,
+    ) -> Self {
+        let x_min = -(top.offset) - reach;
+        let y_min = -(top.offset) - reach;
+        let x_span = (width as i32 + reach) - x_min;
+        let rows = ((height as i32 + reach) - y_min) as usize;
+        // One more run than the span needs, so a run starting at any phase and column holds the
+        // whole row of coarse origins.
+        let row_len = (x_span / step + 2) as usize;
+        let mut data = vec![outside; step as usize * rows * row_len];
+        data.par_chunks_mut(rows * row_len)
+            .enumerate()
+            .for_each(|(phase, plane)| {
+                for (y, run) in plane.chunks_mut(row_len).enumerate() {
+                    for (i, v) in run.iter_mut().enumerate() {
+                        let x = x_min + i as i32 * step + phase as i32;
+                        *v = top.get(x, y_min + y as i32, outside);
+                    }
+                }
+            });
+        Self {
+            step,
+            reach,
+            x_min,
+            y_min,
+            rows,
+            row_len,
+            data,
+        }
+    }
+
+    /// The run of `count` values at columns `x, x + step, ...` of row `y` (`None` when it leaves
+    /// the stored span).
+    #[inline]
+    fn run(&self, x: i32, y: i32, count: usize) -> Option<&[Likelihood]> {
+        let (dx, dy) = (x - self.x_min, y - self.y_min);
+        if dx < 0 || dy < 0 || dy as usize >= self.rows {
+            return None;
+        }
+        let (phase, i) = ((dx % self.step) as usize, (dx / self.step) as usize);
+        let start = (phase * self.rows + dy as usize) * self.row_len + i;
+        (i + count <= self.row_len).then(|| &self.data[start..start + count])
+    }
+}
+
 /// A search node: a heading and the cell box `[col, col + 2^level) x [row, row + 2^level)`; `score` is
 /// the sum of stored likelihoods (an upper bound of every leaf below it; exact for a leaf).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -568,6 +644,8 @@ pub struct BnbMatcher {
     outside: Likelihood,
     /// `levels[d]` is the max-pooled grid of width `2^d`; `levels[0]` is the likelihood grid.
     levels: Vec<PoolGrid>,
+    /// The coarsest level by column phase, for scoring the coarse nodes a row at a time.
+    coarse_phases: CoarsePhases,
 }
 
 impl BnbMatcher {
@@ -621,6 +699,13 @@ impl BnbMatcher {
             config.branch_and_bound_depth,
             outside,
         );
+        let top = levels.last().expect("the depth is at least 1");
+        // Points beyond `max_range_m` are not used, so none lands farther than this from its node's
+        // origin (a node covers `step` cells more).
+        let step = 1i32 << (levels.len() - 1);
+        let reach = (config.max_range_m / grid.resolution_m()).ceil().min(1e6) as i32 + 2;
+        let coarse_phases =
+            CoarsePhases::new(top, step, grid.width(), grid.height(), reach, outside);
         Ok(BnbMatcher {
             config: config.clone(),
             width: grid.width(),
@@ -629,6 +714,7 @@ impl BnbMatcher {
             map_from_grid: *grid.map_from_grid(),
             outside,
             levels,
+            coarse_phases,
         })
     }
 
@@ -639,10 +725,9 @@ impl BnbMatcher {
 
     /// Bytes held by the precomputed grids.
     pub fn memory_bytes(&self) -> usize {
-        self.levels
-            .iter()
-            .map(|l| l.data.len() * std::mem::size_of::<Likelihood>())
-            .sum()
+        let cells: usize =
+            self.levels.iter().map(|l| l.data.len()).sum::<usize>() + self.coarse_phases.data.len();
+        cells * std::mem::size_of::<Likelihood>()
     }
 
     /// The likelihood [0, 1] of one cell of the finest grid (outside the grid: the unknown floor).
@@ -746,21 +831,20 @@ impl BnbMatcher {
             .into_par_iter()
             .flat_map_iter(|h| {
                 let mut nodes = Vec::new();
+                let (mut acc, mut sums) = (Vec::new(), Vec::new());
                 let mut row = space.row_min;
                 while row <= space.row_max {
-                    let mut col = space.col_min;
-                    while col <= space.col_max {
-                        let score = self.score(&space, top_level, h, col, row);
+                    self.coarse_row(&space, h, row, (&mut acc, &mut sums));
+                    for (k, &score) in sums.iter().enumerate() {
                         if score >= space.threshold_sum {
                             nodes.push(Node {
                                 score,
                                 heading: h as u32,
-                                col,
+                                col: space.col_min + k as i32 * step,
                                 row,
                                 level: top_level as u8,
                             });
                         }
-                        col += step;
                     }
                     row += step;
                 }
@@ -983,6 +1067,49 @@ impl BnbMatcher {
         }
     }
 
+    /// The coarsest level's scores ([`score`](Self::score) at the top level) of the nodes of one row
+    /// of heading `heading`, origins `col_min, col_min + step, ...` up to `col_max`, into `sums`
+    /// (`acc` is scratch). A point's values for the whole row are one run of [`CoarsePhases`], added
+    /// at once. Where a point lands beyond the runs' reach (none does: the points are within
+    /// `max_range_m`) the row is scored node by node instead.
+    fn coarse_row(
+        &self,
+        space: &SearchSpace,
+        heading: usize,
+        row: i32,
+        (acc, sums): (&mut Vec<u32>, &mut Vec<u64>),
+    ) {
+        let phases = &self.coarse_phases;
+        let count = ((space.col_max - space.col_min) / phases.step + 1) as usize;
+        let offsets = &space.offsets[heading];
+        acc.clear();
+        acc.resize(count, 0);
+        sums.clear();
+        // Sums in 32 bits (vectorized four at a time): at most 255 per point.
+        let mut in_runs = offsets.len() <= (u32::MAX / PROBABILITY_SCALE as u32) as usize;
+        for &(dx, dy) in offsets {
+            let run = (in_runs && dx.abs() <= phases.reach && dy.abs() <= phases.reach)
+                .then(|| phases.run(space.col_min + dx, row + dy, count))
+                .flatten();
+            let Some(run) = run else {
+                in_runs = false;
+                break;
+            };
+            for (sum, &v) in acc.iter_mut().zip(run) {
+                *sum += v as u32;
+            }
+        }
+        if in_runs {
+            sums.extend(acc.iter().map(|&s| s as u64));
+        } else {
+            let top = self.levels.len() - 1;
+            sums.extend((0..count).map(|k| {
+                let col = space.col_min + k as i32 * phases.step;
+                self.score(space, top, heading, col, row)
+            }));
+        }
+    }
+
     /// Sum of the level-`level` grid over the shifted points: Hess et al. eq. (12) for a leaf
     /// (level 0) and the bound of eq. (13)-(15) for an inner node. 75 % of the samples of a profiled
     /// `--method bnb` run over the ACES case's queries, indexing included. Stopping a sum once the points left cannot lift it to the floor (checked
@@ -1194,8 +1321,10 @@ mod tests {
         }
     }
 
-    #[test]
-    fn nodes_scored_together_have_the_sums_of_nodes_scored_alone() {
+    /// A 70 x 45-cell grid of random occupied, unknown and free cells, its matcher (depth 5, no
+    /// subsampling) and a scan of 90 points at 0.2-1.5 m: from most origins some points land
+    /// outside the 3.5 x 2.25 m grid, from some none do.
+    fn random_matcher_and_scan(max_range_m: f64) -> (BnbMatcher, Scan) {
         use crate::map::{FREE, OCCUPIED, UNKNOWN};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let (w, h) = (70usize, 45usize);
@@ -1210,11 +1339,10 @@ mod tests {
         let config = BnbConfig {
             branch_and_bound_depth: 5,
             point_subsample_m: 0.0,
+            max_range_m,
             ..BnbConfig::default()
         };
         let matcher = BnbMatcher::new(&grid, &config).unwrap();
-        // Ranges of 0.2-1.5 m: from most origins some points land outside the 3.5 x 2.25 m grid
-        // (the per-point edge path), from some none do (the linear path).
         let ranges: Vec<f32> = (0..90).map(|_| rng.random_range(0.2..1.5f32)).collect();
         let scan = Scan {
             stamp_s: 0.0,
@@ -1224,6 +1352,13 @@ mod tests {
             range_max_m: 10.0,
             ranges_m: ranges,
         };
+        (matcher, scan)
+    }
+
+    #[test]
+    fn nodes_scored_together_have_the_sums_of_nodes_scored_alone() {
+        let (matcher, scan) = random_matcher_and_scan(BnbConfig::default().max_range_m);
+        let (w, h) = (matcher.width, matcher.height);
         let (space, status) = matcher.prepare(&scan, &Point2::new(1.75, 1.1), None);
         assert_eq!(status, None);
         let (mut linear, mut edge) = (0, 0);
@@ -1269,6 +1404,40 @@ mod tests {
             linear > 100 && edge > 100,
             "both paths: {linear} linear, {edge} edge"
         );
+    }
+
+    #[test]
+    fn coarse_rows_have_the_scores_of_their_nodes_alone() {
+        // Built for 1.0 m, the runs reach 22 cells; searched with 30 m, points land up to 30 cells
+        // out, so some rows take the node-by-node path.
+        for built_for_m in [30.0, 1.0] {
+            let (mut matcher, scan) = random_matcher_and_scan(built_for_m);
+            matcher.config.max_range_m = 30.0;
+            let top = matcher.levels.len() - 1;
+            let step = 1i32 << top;
+            // The whole map, then a window whose origins start inside it.
+            for centre in [None, Some(Point2::new(2.5, 1.5))] {
+                let mut m = matcher.clone();
+                m.config.linear_window_m = centre.map(|_| 0.6);
+                let at = centre.unwrap_or(Point2::new(1.75, 1.1));
+                let (space, status) = m.prepare(&scan, &at, None);
+                assert_eq!(status, None);
+                let (mut acc, mut sums) = (Vec::new(), Vec::new());
+                for heading in 0..space.offsets.len() {
+                    for row in space.row_min..=space.row_max {
+                        m.coarse_row(&space, heading, row, (&mut acc, &mut sums));
+                        let alone: Vec<u64> = (space.col_min..=space.col_max)
+                            .step_by(step as usize)
+                            .map(|col| m.score(&space, top, heading, col, row))
+                            .collect();
+                        assert_eq!(
+                            sums, alone,
+                            "built for {built_for_m} m, heading {heading}, row {row}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
