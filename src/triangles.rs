@@ -437,7 +437,7 @@ impl PairIndex {
             ) + base_bin(p.base_rad as f64)
         };
         // Each pair's bucket computed once, not at every comparison of the sort (there it was
-        // 12 % of freiburg-campus's one-thread index build). The ends are distinct, so the
+        // about a tenth of freiburg-campus's one-thread index build). The ends are distinct, so the
         // unstable sort gives the one order of `(bucket, ends)`.
         let mut keyed: Vec<(usize, MapPair)> = pairs.drain(..).map(|p| (key(&p), p)).collect();
         keyed.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.ends.cmp(&b.1.ends)));
