@@ -701,9 +701,12 @@ impl BnbMatcher {
         );
         let top = levels.last().expect("the depth is at least 1");
         // Points beyond `max_range_m` are not used, so none lands farther than this from its node's
-        // origin (a node covers `step` cells more).
+        // origin. Capped at the map's larger side, so a long range cannot make the copy huge (rows
+        // with points beyond it are scored node by node).
         let step = 1i32 << (levels.len() - 1);
-        let reach = (config.max_range_m / grid.resolution_m()).ceil().min(1e6) as i32 + 2;
+        let longer_side = grid.width().max(grid.height()) as f64;
+        let reach =
+            ((config.max_range_m / grid.resolution_m()).ceil() + 2.0).min(longer_side) as i32;
         let coarse_phases =
             CoarsePhases::new(top, step, grid.width(), grid.height(), reach, outside);
         Ok(BnbMatcher {
