@@ -253,18 +253,8 @@ impl CellClass {
 impl Verifier {
     /// Precomputes the distance field of `grid` and its cell classes (one byte per cell).
     pub fn new(grid: &OccupancyGrid, config: VerifyConfig) -> Result<Self, ConfigError> {
-        Self::with_field(grid, grid.distance_field(), config)
-    }
-
-    /// [`Verifier::new`] with `grid`'s distance field already computed (`grid.distance_field()`),
-    /// which the map index shares between the parts it builds.
-    pub(crate) fn with_field(
-        grid: &OccupancyGrid,
-        distances: DistanceField,
-        config: VerifyConfig,
-    ) -> Result<Self, ConfigError> {
         config.validate()?;
-        debug_assert_eq!(distances.distances_m().len(), grid.cells().len());
+        let distances = grid.distance_field();
         let classes = grid
             .cells()
             .iter()
