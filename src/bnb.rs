@@ -1073,8 +1073,8 @@ impl BnbMatcher {
     /// The coarsest level's scores ([`score`](Self::score) at the top level) of the nodes of one row
     /// of heading `heading`, origins `col_min, col_min + step, ...` up to `col_max`, into `sums`
     /// (`acc` is scratch). A point's values for the whole row are one run of [`CoarsePhases`], added
-    /// at once. Where a point lands beyond the runs' reach (none does: the points are within
-    /// `max_range_m`) the row is scored node by node instead.
+    /// at once. Where a point lands beyond the runs' reach (only on a map whose larger side is
+    /// shorter than `max_range_m`) the row is scored node by node instead.
     fn coarse_row(
         &self,
         space: &SearchSpace,
