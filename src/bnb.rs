@@ -427,8 +427,6 @@ fn build_pyramid(
 #[derive(Debug, Clone)]
 struct CoarsePhases {
     step: i32,
-    /// How far a point may land from its node's origin [cells] and still be read from here.
-    reach: i32,
     x_min: i32,
     y_min: i32,
     rows: usize,
@@ -465,7 +463,6 @@ impl CoarsePhases {
             });
         Self {
             step,
-            reach,
             x_min,
             y_min,
             rows,
@@ -1090,16 +1087,15 @@ impl BnbMatcher {
         sums.clear();
         // Sums in 32 bits (vectorized four at a time): at most 255 per point.
         let mut in_runs = offsets.len() <= (u32::MAX / PROBABILITY_SCALE as u32) as usize;
-        for &(dx, dy) in offsets {
-            let run = (in_runs && dx.abs() <= phases.reach && dy.abs() <= phases.reach)
-                .then(|| phases.run(space.col_min + dx, row + dy, count))
-                .flatten();
-            let Some(run) = run else {
-                in_runs = false;
-                break;
-            };
-            for (sum, &v) in acc.iter_mut().zip(run) {
-                *sum += v as u32;
+        if in_runs {
+            for &(dx, dy) in offsets {
+                let Some(run) = phases.run(space.col_min + dx, row + dy, count) else {
+                    in_runs = false;
+                    break;
+                };
+                for (sum, &v) in acc.iter_mut().zip(run) {
+                    *sum += v as u32;
+                }
             }
         }
         if in_runs {
