@@ -1,9 +1,10 @@
 //! The processor a run was timed on, for the report.
 //!
-//! Times per query mean little without it: the same binary and queries gave the fast path a
-//! median of 2.03 ms on the AMD EPYC host of 2026-12-24 (`rustc` calls its processor `znver3`)
-//! and 3.40 ms on the family-23 model-1 EPYC of 2026-12-25 (`znver1`, 8 MiB of L3), while the
-//! compute-bound branch and bound took 1.2x, not 1.7x. So REPORT.md names the processor.
+//! Times per query mean little without it: on the same queries the fast path's median was
+//! 2.03 ms in `eval/` (54e3950, 2026-12-24, on a host a session of that day named `znver3`) and
+//! 3.27-3.40 ms at d89be42, whose fast path is faster per query, on the family-23 model-1 EPYC of
+//! 2026-12-25 (`znver1`, 8 MiB of L3); the compute-bound branch and bound moved much less. So
+//! REPORT.md names the processor.
 
 use std::path::Path;
 
