@@ -40,6 +40,7 @@
 
 use crate::error::ConfigError;
 use crate::geometry::{floor_i64, pose2, voxel_filter, Pose2};
+use crate::heading_prior::HeadingMask;
 use crate::map::{Cell, CellState, DistanceField, OccupancyGrid};
 use crate::scan::Scan;
 use nalgebra::Point2;
@@ -300,8 +301,10 @@ pub enum BnbStatus {
 /// Work counters of one search.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct BnbStats {
-    /// Discretised headings searched.
+    /// Discretised headings of the search's step over the full turn.
     pub headings: usize,
+    /// Of them, those searched (all but the ones a heading prior ruled out).
+    pub headings_searched: usize,
     /// Scan points used after range and voxel filtering.
     pub points_used: usize,
     /// Coarsest-level nodes scored (over all headings).
@@ -799,11 +802,7 @@ impl BnbMatcher {
     /// the acceptance threshold to `max(min_score, initial_bound)`: the search then only looks for
     /// something at least that good and prunes from the start.
     pub fn search(&self, scan: &Scan, initial_bound: Option<f64>) -> BnbResult {
-        let centre = Point2::new(
-            self.width as f64 * self.resolution_m / 2.0,
-            self.height as f64 * self.resolution_m / 2.0,
-        );
-        self.search_around(scan, &(self.map_from_grid * centre), initial_bound)
+        self.search_around(scan, &self.centre(), initial_bound)
     }
 
     /// Like [`search`](Self::search), with the translation window (if `linear_window_m` is set)
@@ -813,6 +812,50 @@ impl BnbMatcher {
         scan: &Scan,
         centre_map: &Point2<f64>,
         initial_bound: Option<f64>,
+    ) -> BnbResult {
+        self.search_in(scan, centre_map, initial_bound, &HeadingMask::all(), true)
+    }
+
+    /// Like [`search`](Self::search), over the heading steps `headings` may allow only (any
+    /// heading within half a step allowed, [`HeadingMask::allows_any`]): the full search's
+    /// discretisation with the other steps left out.
+    pub fn search_within(
+        &self,
+        scan: &Scan,
+        initial_bound: Option<f64>,
+        headings: &HeadingMask,
+    ) -> BnbResult {
+        self.search_in(scan, &self.centre(), initial_bound, headings, true)
+    }
+
+    /// The heading steps [`search_within`](Self::search_within) leaves out, searched alone: the
+    /// two together search every step once.
+    pub fn search_outside(
+        &self,
+        scan: &Scan,
+        initial_bound: Option<f64>,
+        headings: &HeadingMask,
+    ) -> BnbResult {
+        self.search_in(scan, &self.centre(), initial_bound, headings, false)
+    }
+
+    /// The map-frame centre of the grid.
+    fn centre(&self) -> Point2<f64> {
+        let centre = Point2::new(
+            self.width as f64 * self.resolution_m / 2.0,
+            self.height as f64 * self.resolution_m / 2.0,
+        );
+        self.map_from_grid * centre
+    }
+
+    /// The search over the heading steps `headings` may allow (`inside`) or those it rules out.
+    fn search_in(
+        &self,
+        scan: &Scan,
+        centre_map: &Point2<f64>,
+        initial_bound: Option<f64>,
+        headings: &HeadingMask,
+        inside: bool,
     ) -> BnbResult {
         let started = Instant::now();
         let (space, status) = self.prepare(scan, centre_map, initial_bound);
@@ -827,7 +870,9 @@ impl BnbMatcher {
         // Score the coarsest level for every heading (Hess et al. Algorithm 3, the initial set C_0):
         // each node's bound covers a 2^(depth-1)-cell square of origins.
         let coarse_count = AtomicU64::new(0);
-        let mut coarse: Vec<Node> = (0..space.offsets.len())
+        let searched = self.searched_headings(&space, headings, inside);
+        result.stats.headings_searched = searched.len();
+        let mut coarse: Vec<Node> = searched
             .into_par_iter()
             .flat_map_iter(|h| {
                 let mut nodes = Vec::new();
@@ -873,18 +918,29 @@ impl BnbMatcher {
     /// The brute-force reference: scores every leaf of the same discretisation and applies the same
     /// greedy distinctness rule. O(headings x cells x points): for tests on small maps only.
     pub fn exhaustive_search(&self, scan: &Scan, initial_bound: Option<f64>) -> BnbResult {
+        self.exhaustive_within(scan, initial_bound, &HeadingMask::all())
+    }
+
+    /// The brute-force reference of [`search_within`](Self::search_within).
+    pub fn exhaustive_within(
+        &self,
+        scan: &Scan,
+        initial_bound: Option<f64>,
+        headings: &HeadingMask,
+    ) -> BnbResult {
         let started = Instant::now();
-        let centre = Point2::new(
-            self.width as f64 * self.resolution_m / 2.0,
-            self.height as f64 * self.resolution_m / 2.0,
-        );
-        let (space, status) = self.prepare(scan, &(self.map_from_grid * centre), initial_bound);
+        let (space, status) = self.prepare(scan, &self.centre(), initial_bound);
         let mut result = self.empty_result(&space, status);
         if status.is_some() {
             result.elapsed = started.elapsed();
             return result;
         }
-        let leaves: Vec<Node> = (0..space.offsets.len())
+        let searched = self.searched_headings(&space, headings, true);
+        result.stats.headings_searched = searched.len();
+        result.stats.leaves_scored = (searched.len() as u64)
+            * ((space.col_max - space.col_min + 1) as u64)
+            * ((space.row_max - space.row_min + 1) as u64);
+        let leaves: Vec<Node> = searched
             .into_par_iter()
             .flat_map_iter(|h| {
                 let mut out = Vec::new();
@@ -905,14 +961,25 @@ impl BnbMatcher {
                 out
             })
             .collect();
-        result.stats.leaves_scored = (space.offsets.len() as u64)
-            * ((space.col_max - space.col_min + 1) as u64)
-            * ((space.row_max - space.row_min + 1) as u64);
         self.finish(&space, leaves, result, started)
     }
 
-    /// Points, headings, window and threshold of one search; `Some(status)` when there is nothing
-    /// to search.
+    /// The heading steps of `space` that `headings` may allow (`inside`), or the others: a grid
+    /// heading `h * step` is the laser's map heading `h * step + yaw`, allowed when any heading
+    /// within half a step of it is.
+    fn searched_headings(
+        &self,
+        space: &SearchSpace,
+        headings: &HeadingMask,
+        inside: bool,
+    ) -> Vec<usize> {
+        let yaw = self.map_from_grid.rotation.angle();
+        let step = space.angular_step_rad;
+        (0..space.offsets.len())
+            .filter(|&h| headings.allows_any(yaw + (h as f64 - 0.5) * step, step) == inside)
+            .collect()
+    }
+
     /// Shared end of both searches: the best leaf, then the best distinct ones above the runner-up
     /// floor, best first.
     fn finish(
@@ -939,6 +1006,8 @@ impl BnbMatcher {
         result
     }
 
+    /// Points, headings, window and threshold of one search; `Some(status)` when there is nothing
+    /// to search.
     fn prepare(
         &self,
         scan: &Scan,
@@ -1041,6 +1110,7 @@ impl BnbMatcher {
             angular_step_rad: space.angular_step_rad,
             stats: BnbStats {
                 headings: space.offsets.len(),
+                headings_searched: 0,
                 points_used: points,
                 ..BnbStats::default()
             },
@@ -1437,6 +1507,63 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_heading_mask_leaves_out_its_steps_and_changes_nothing_else() {
+        let (mut matcher, scan) = random_matcher_and_scan(BnbConfig::default().max_range_m);
+        // A yaw, so the mask is read in the map frame.
+        matcher.map_from_grid = pose2(0.4, -0.2, 0.9);
+        matcher.config.angular_step_rad = Some(4f64.to_radians());
+        matcher.config.max_candidates_returned = 6;
+        let all = matcher.search(&scan, None);
+        assert_eq!(all.stats.headings_searched, all.stats.headings);
+        let mut searched_some = false;
+        for (first, len) in [(0, 180), (10, 40), (100, 25), (170, 30), (33, 1)] {
+            let mask = HeadingMask::from_bins(|b| (b + 180 - first) % 180 < len);
+            let within = matcher.search_within(&scan, None, &mask);
+            let brute = matcher.exhaustive_within(&scan, None, &mask);
+            assert_eq!(within.candidates, brute.candidates, "bins {first}+{len}");
+            assert_eq!(
+                within.stats.headings_searched,
+                brute.stats.headings_searched
+            );
+            assert!(within.stats.headings_searched <= within.stats.headings);
+            searched_some |= within.stats.headings_searched < within.stats.headings;
+            // Every candidate's heading is allowed, to within the half step searched around it.
+            let half_step = within.angular_step_rad / 2.0;
+            for c in &within.candidates {
+                let theta = c.map_from_laser.rotation.angle();
+                assert!(
+                    mask.allows_any(theta - half_step, 2.0 * half_step),
+                    "{theta}"
+                );
+            }
+            if len == 180 {
+                assert_eq!(within.candidates, all.candidates);
+            }
+            // The steps left out are searched by `search_outside`, and the two share none.
+            let outside = matcher.search_outside(&scan, None, &mask);
+            assert_eq!(
+                within.stats.headings_searched + outside.stats.headings_searched,
+                all.stats.headings
+            );
+            for c in &outside.candidates {
+                let theta = c.map_from_laser.rotation.angle();
+                assert!(
+                    !mask.allows_any(theta - half_step, 2.0 * half_step),
+                    "{theta}"
+                );
+            }
+            // The best of all is the best of the two.
+            let best_of_two = [&within, &outside]
+                .into_iter()
+                .filter_map(|r| r.best())
+                .max_by(|a, b| a.score.total_cmp(&b.score))
+                .map(|c| c.score);
+            assert_eq!(best_of_two, all.best().map(|c| c.score));
+        }
+        assert!(searched_some);
     }
 
     #[test]

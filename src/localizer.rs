@@ -3,7 +3,7 @@
 //! verification) and, when it has no confident answer, the exhaustive branch-and-bound fallback whose
 //! candidates go through the same ICP and verification. One decision over all verified candidates.
 
-use crate::bnb::{BnbConfig, BnbMatcher};
+use crate::bnb::{BnbConfig, BnbMatcher, BnbResult};
 use crate::cif::{CifConfig, CifExtractor, Descriptor};
 use crate::error::ConfigError;
 use crate::geometry::{heading, pose2, Pose2};
@@ -110,6 +110,22 @@ pub struct LayeringConfig {
     pub prerank_hit_distance_m: f64,
     /// Candidates of branch and bound refined and verified.
     pub max_bnb_candidates: usize,
+    /// In `auto`, the fallback searches only the heading steps the scan's heading prior allows
+    /// (the prior the fast path's matches pass, [`crate::heading_prior`]), and the others too only
+    /// when nothing fits there (the search finds nothing above the fast path's best and that best
+    /// is `not_found`): a cluttered scan's walls can rule out its true heading. `--method bnb`
+    /// always searches every heading. Default true.
+    ///
+    /// Measured 2026-12-25 on the `znver1` host, one thread, the report's 422 queries, on and off
+    /// alternated in two rounds: `auto`'s 95th percentile 82.1 and 82.0 ms against 179.4 and
+    /// 189.3, its median 6.04 and 6.10 ms against 6.20 and 6.17; the fallback's search took a
+    /// per-query median of 0.43x its time where it ran (Infinite Corridor 0.39x, Intel 0.36x,
+    /// ACES 0.42x, csail 0.63x, freiburg-079 0.62x; freiburg-campus, whose scans allow every
+    /// heading, 0.99x). Answers: every 5th query of the five indoor logs (489) the same; the whole
+    /// cases (396) the same outcomes, two of their poses a little apart. Without the widening, the
+    /// Intel log's and the Intel case's query 286 (the cluttered corner whose true heading the
+    /// prior rules out) went from right to `not_found`; with it both are right again.
+    pub fallback_heading_prior: bool,
     /// In `auto`, the fast path answers alone when one of these tiers holds for its `localized` best
     /// (any one suffices); otherwise the fallback runs. More keypoints agreeing on one pose is evidence
     /// a lower score lacks, so the tiers trade keypoints for score.
@@ -249,6 +265,7 @@ impl Default for LayeringConfig {
             promoted_cif_hypotheses: 2,
             prerank_hit_distance_m: 0.3,
             max_bnb_candidates: 8,
+            fallback_heading_prior: true,
             // Of the fast path's own answers in two runs of the report's queries (421 + every 7th,
             // 203), those from scans with 2-3 keypoints were 2 right and 2 wrong (180-degree flips);
             // with 4 or more, 184 right and 1 wrong: the first tier.
@@ -513,6 +530,11 @@ pub struct LocalizeStats {
     pub headings_allowed: f64,
     /// Triangle and pair matches the heading prior dropped.
     pub turned_away: usize,
+    /// Share of the fallback's heading steps it searched (0 when it did not run); under 1 when
+    /// `LayeringConfig::fallback_heading_prior` left out the headings the prior rules out.
+    pub fallback_headings: f64,
+    /// Whether the fallback, finding nothing at the allowed headings, searched the others too.
+    pub fallback_widened: bool,
     /// Share of the scan's keypoints within `keypoint_agreement_radius_m` of a map keypoint at the
     /// best pose; `None` when the check did not apply (too few keypoints, no best pose, off).
     pub keypoint_agreement: Option<f64>,
@@ -739,7 +761,25 @@ impl MapIndex {
                 let points = self.bnb.scan_points(scan);
                 self.bnb.score_pose(&points, &best.map_from_laser) * self.layering.bnb_bound_factor
             });
-        let result = self.bnb.search(scan, bound);
+        let result = if self.layering.fallback_heading_prior {
+            let within = self.bnb.search_within(scan, bound, &headings);
+            stats.fallback_headings = share_searched(&within);
+            // Nothing fits at the allowed headings (the search found nothing above the fast
+            // path's best, and that best is `not_found`): the prior, not the map, may be what is
+            // wrong (a cluttered scan's walls), so the headings it ruled out are searched too.
+            if within.candidates.is_empty() && self.decide(&candidates).status == Status::NotFound {
+                let outside = self.bnb.search_outside(scan, bound, &headings);
+                stats.fallback_headings += share_searched(&outside);
+                stats.fallback_widened = outside.stats.headings_searched > 0;
+                outside
+            } else {
+                within
+            }
+        } else {
+            let all = self.bnb.search(scan, bound);
+            stats.fallback_headings = share_searched(&all);
+            all
+        };
         stats.bnb_ms = elapsed_ms(t);
         stats.bnb_candidates = result.candidates.len();
         let t = Instant::now();
@@ -1157,6 +1197,15 @@ impl MapIndex {
             stats,
         }
     }
+}
+
+/// The share of the search's heading steps it searched.
+fn share_searched(result: &BnbResult) -> f64 {
+    let stats = &result.stats;
+    if stats.headings == 0 {
+        return 0.0;
+    }
+    stats.headings_searched as f64 / stats.headings as f64
 }
 
 fn elapsed_ms(since: Instant) -> f64 {

@@ -7,7 +7,7 @@ use cifloc::eval::{
 };
 use cifloc::geometry::pose2;
 use cifloc::io::{carmen, map_server};
-use cifloc::localizer::{LayeringConfig, LocalizerConfig, LostAt, MapIndex, Method};
+use cifloc::localizer::{LayeringConfig, Localization, LocalizerConfig, LostAt, MapIndex, Method};
 use cifloc::map::{Cell, OccupancyGrid, FREE, OCCUPIED, UNKNOWN};
 use cifloc::verify::Status;
 use cifloc::Scan;
@@ -208,6 +208,46 @@ fn a_best_pose_whose_keypoints_miss_the_maps_is_not_localized() {
     assert_eq!(unchecked.status, Status::Localized, "{unchecked:?}");
     let pose = unchecked.map_from_laser.unwrap();
     assert_eq!(classify(Some(&pose), &truth).0, Outcome::Wrong);
+}
+
+/// The fallback searches the headings the scan's prior allows, and the others only when nothing
+/// fits there. Intel case, measured 2026-12-25: query 286, a cluttered corner, is the one whose
+/// prior rules out its true heading; neither path proposes the truth at the allowed headings, so
+/// the search widens and answers it right, as the search over every heading does. Query 0 falls
+/// back and is answered right at the allowed headings alone.
+#[test]
+fn the_fallback_widens_past_the_heading_prior_only_when_nothing_fits() {
+    let (dir, grid, scans) = case_map_and_scans("intel");
+    let references = read_reference_csv(&dir.join("gt.csv")).unwrap();
+    let truth = |index: usize| references.iter().find(|r| r.index == index).unwrap();
+    let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
+    let right = |answer: &Localization, index: usize| {
+        let localized = (answer.status == Status::Localized)
+            .then_some(())
+            .and(answer.map_from_laser);
+        classify(localized.as_ref(), &truth(index).map_from_laser).0 == Outcome::Correct
+    };
+
+    let cluttered = index.localize(&scans[286], Method::Auto);
+    assert!(cluttered.stats.fallback_widened, "{:?}", cluttered.stats);
+    assert!((cluttered.stats.fallback_headings - 1.0).abs() < 1e-9);
+    assert!(right(&cluttered, 286), "{cluttered:?}");
+
+    let plain = index.localize(&scans[0], Method::Auto);
+    assert!(plain.stats.fallback_ran && !plain.stats.fallback_widened);
+    assert!(plain.stats.fallback_headings > 0.0 && plain.stats.fallback_headings < 0.5);
+    assert!(right(&plain, 0), "{plain:?}");
+
+    let every_heading = index
+        .with_layering(LayeringConfig {
+            fallback_heading_prior: false,
+            ..LayeringConfig::default()
+        })
+        .unwrap();
+    let searched_all = every_heading.localize(&scans[286], Method::Auto);
+    assert!(!searched_all.stats.fallback_widened);
+    assert!((searched_all.stats.fallback_headings - 1.0).abs() < 1e-9);
+    assert!(right(&searched_all, 286), "{searched_all:?}");
 }
 
 /// The same scans from a ROS 2 bag and from a CARMEN log get the same answers: the CARMEN reader
