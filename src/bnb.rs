@@ -315,6 +315,25 @@ pub struct BnbStats {
     pub leaves_scored: u64,
 }
 
+/// A search split by a heading prior ([`BnbMatcher::search_split`]): the allowed heading steps
+/// searched, the rest left for [`BnbMatcher::search_rest`].
+#[derive(Debug)]
+pub struct PriorSplit {
+    space: SearchSpace,
+    /// The leaves the allowed steps accepted.
+    leaves: Vec<Node>,
+    /// The heading steps left out.
+    rest: Vec<usize>,
+    within: BnbResult,
+}
+
+impl PriorSplit {
+    /// The search over the allowed heading steps alone ([`BnbMatcher::search_within`]'s result).
+    pub fn within(&self) -> &BnbResult {
+        &self.within
+    }
+}
+
 /// What a search returns.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BnbResult {
@@ -520,6 +539,7 @@ fn best_of(a: Option<Node>, b: Option<Node>) -> Option<Node> {
 }
 
 /// Everything one search needs besides the matcher.
+#[derive(Debug)]
 struct SearchSpace {
     /// Per heading, the integer cell offsets of the rotated points from the origin cell.
     offsets: Vec<Vec<(i32, i32)>>,
@@ -864,24 +884,102 @@ impl BnbMatcher {
             result.elapsed = started.elapsed();
             return result;
         }
+        let steps = self.searched_headings(&space, headings, inside);
+        let leaves = self.search_steps(&space, steps, space.threshold_sum, &mut result.stats);
+        self.finish(&space, leaves, result, started)
+    }
+
+    /// The first half of a search split by a heading prior: the heading steps `headings` may allow
+    /// ([`search_within`](Self::search_within)'s result, [`PriorSplit::within`]), with what
+    /// [`search_rest`](Self::search_rest) needs to complete it to the full search.
+    pub fn search_split(
+        &self,
+        scan: &Scan,
+        initial_bound: Option<f64>,
+        headings: &HeadingMask,
+    ) -> PriorSplit {
+        let started = Instant::now();
+        let (space, status) = self.prepare(scan, &self.centre(), initial_bound);
+        let mut within = self.empty_result(&space, status);
+        if status.is_some() {
+            within.elapsed = started.elapsed();
+            return PriorSplit {
+                space,
+                leaves: Vec::new(),
+                rest: Vec::new(),
+                within,
+            };
+        }
+        let steps = self.searched_headings(&space, headings, true);
+        let rest = self.searched_headings(&space, headings, false);
+        let leaves = self.search_steps(&space, steps, space.threshold_sum, &mut within.stats);
+        let within = self.finish(&space, leaves.clone(), within, started);
+        PriorSplit {
+            space,
+            leaves,
+            rest,
+            within,
+        }
+    }
+
+    /// Completes a split search: the heading steps the first half left out, searched from the
+    /// runner-up floor of the first half's best (no leaf under it can be a candidate of the
+    /// whole), and the candidates picked from the leaves of both. The result is the full
+    /// search's ([`search`](Self::search) with the same bound), its counters the two halves'.
+    pub fn search_rest(&self, split: PriorSplit) -> BnbResult {
+        let started = Instant::now();
+        let PriorSplit {
+            space,
+            mut leaves,
+            rest,
+            within,
+        } = split;
+        let mut result = within;
+        if space.offsets.is_empty() {
+            return result;
+        }
+        let floor = leaves
+            .iter()
+            .copied()
+            .reduce(|a, b| if b.better_than(&a) { b } else { a })
+            .map_or(space.threshold_sum, |best| {
+                space.runner_up_floor(best.score)
+            });
+        let mut stats = result.stats;
+        let more = self.search_steps(&space, rest, floor, &mut stats);
+        leaves.extend(more);
+        let elapsed = result.elapsed;
+        result.stats = stats;
+        let mut result = self.finish(&space, leaves, result, started);
+        result.elapsed += elapsed;
+        result
+    }
+
+    /// Coarse level and traversal over the heading steps `steps` from the acceptance threshold
+    /// `threshold_sum` (at least the space's): the leaves accepted, the counters added to `stats`.
+    fn search_steps(
+        &self,
+        space: &SearchSpace,
+        steps: Vec<usize>,
+        threshold_sum: u64,
+        stats: &mut BnbStats,
+    ) -> Vec<Node> {
         let top_level = self.levels.len() - 1;
         let step = 1i32 << top_level;
-
         // Score the coarsest level for every heading (Hess et al. Algorithm 3, the initial set C_0):
         // each node's bound covers a 2^(depth-1)-cell square of origins.
         let coarse_count = AtomicU64::new(0);
-        let searched = self.searched_headings(&space, headings, inside);
-        result.stats.headings_searched = searched.len();
-        let mut coarse: Vec<Node> = searched
+        stats.headings_searched += steps.len();
+        let mut coarse: Vec<Node> = steps
             .into_par_iter()
             .flat_map_iter(|h| {
                 let mut nodes = Vec::new();
                 let (mut acc, mut sums) = (Vec::new(), Vec::new());
                 let mut row = space.row_min;
                 while row <= space.row_max {
-                    self.coarse_row(&space, h, row, (&mut acc, &mut sums));
+                    self.coarse_row(space, h, row, (&mut acc, &mut sums));
                     for (k, &score) in sums.iter().enumerate() {
-                        if score >= space.threshold_sum {
+                        if score >= threshold_sum {
                             nodes.push(Node {
                                 score,
                                 heading: h as u32,
@@ -900,19 +998,18 @@ impl BnbMatcher {
             })
             .collect();
         coarse.sort_unstable_by_key(Node::key);
-        result.stats.coarse_nodes = coarse_count.into_inner();
+        stats.coarse_nodes += coarse_count.into_inner();
 
         // One traversal (Hess et al. Algorithm 3, depth first from the sorted coarse nodes) that
         // prunes against the runner-up floor of the best leaf found so far instead of the best
         // itself, and collects every leaf reaching that floor. The floor only rises and never
         // passes the final one, so every leaf reaching the final floor is collected: the best and
         // the greedy list of distinct runner-ups are then exact.
-        let bound = AtomicU64::new(space.threshold_sum);
-        let local = self.traverse(&space, &coarse, &bound);
-        result.stats.nodes_expanded = local.nodes_expanded;
-        result.stats.leaves_scored = local.leaves_scored;
-        let leaves = local.accepted;
-        self.finish(&space, leaves, result, started)
+        let bound = AtomicU64::new(threshold_sum);
+        let local = self.traverse(space, &coarse, &bound);
+        stats.nodes_expanded += local.nodes_expanded;
+        stats.leaves_scored += local.leaves_scored;
+        local.accepted
     }
 
     /// The brute-force reference: scores every leaf of the same discretisation and applies the same
@@ -1518,6 +1615,7 @@ mod tests {
         matcher.config.max_candidates_returned = 6;
         let all = matcher.search(&scan, None);
         assert_eq!(all.stats.headings_searched, all.stats.headings);
+        assert!(all.candidates.len() >= 2, "{:?}", all.candidates);
         let mut searched_some = false;
         for (first, len) in [(0, 180), (10, 40), (100, 25), (170, 30), (33, 1)] {
             let mask = HeadingMask::from_bins(|b| (b + 180 - first) % 180 < len);
@@ -1541,6 +1639,21 @@ mod tests {
             }
             if len == 180 {
                 assert_eq!(within.candidates, all.candidates);
+            }
+            // Split in two, the search is the full one.
+            let split = matcher.search_split(&scan, None, &mask);
+            assert_eq!(split.within().candidates, within.candidates);
+            let whole = matcher.search_rest(split);
+            assert_eq!(whole.candidates, all.candidates, "bins {first}+{len}");
+            assert_eq!(whole.stats.headings_searched, all.stats.headings);
+            for bound in [0.6, 0.75] {
+                let split = matcher.search_split(&scan, Some(bound), &mask);
+                let whole = matcher.search_rest(split);
+                assert_eq!(
+                    whole.candidates,
+                    matcher.search(&scan, Some(bound)).candidates,
+                    "bins {first}+{len}, bound {bound}"
+                );
             }
             // The steps left out are searched by `search_outside`, and the two share none.
             let outside = matcher.search_outside(&scan, None, &mask);

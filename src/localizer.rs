@@ -110,21 +110,29 @@ pub struct LayeringConfig {
     pub prerank_hit_distance_m: f64,
     /// Candidates of branch and bound refined and verified.
     pub max_bnb_candidates: usize,
-    /// In `auto`, the fallback searches only the heading steps the scan's heading prior allows
-    /// (the prior the fast path's matches pass, [`crate::heading_prior`]), and the others too only
-    /// when nothing fits there (the search finds nothing above the fast path's best and that best
-    /// is `not_found`): a cluttered scan's walls can rule out its true heading. `--method bnb`
-    /// always searches every heading. Default true.
+    /// In `auto`, the fallback searches the heading steps the scan's heading prior allows first
+    /// (the prior the fast path's matches pass, [`crate::heading_prior`]) and decides on them
+    /// alone. When that decision is `ambiguous`, it is the answer: the headings left out could
+    /// only add runner-ups, or a better best at a heading the prior rules out. Otherwise the
+    /// search is completed to every heading ([`BnbMatcher::search_rest`], from the runner-up floor
+    /// of the allowed headings' best) and the answer is the full search's, so the prior never
+    /// changes a `localized` answer nor hides its runner-ups: the true heading of a cluttered
+    /// scan can be one it rules out. `--method bnb` always searches every heading. Default true.
     ///
     /// Measured 2026-12-25 on the `znver1` host, one thread, the report's 422 queries, on and off
-    /// alternated in two rounds: `auto`'s 95th percentile 82.1 and 82.0 ms against 179.4 and
-    /// 189.3, its median 6.04 and 6.10 ms against 6.20 and 6.17; the fallback's search took a
-    /// per-query median of 0.43x its time where it ran (Infinite Corridor 0.39x, Intel 0.36x,
-    /// ACES 0.42x, csail 0.63x, freiburg-079 0.62x; freiburg-campus, whose scans allow every
-    /// heading, 0.99x). Answers: every 5th query of the five indoor logs (489) the same; the whole
-    /// cases (396) the same outcomes, two of their poses a little apart. Without the widening, the
-    /// Intel log's and the Intel case's query 286 (the cluttered corner whose true heading the
-    /// prior rules out) went from right to `not_found`; with it both are right again.
+    /// alternated in two rounds: the same answer for every query; `auto`'s 95th percentile 143.4
+    /// and 104.2 ms against 151.4 and 127.7, its median 6.01 and 5.07 ms against 5.91 and 5.26.
+    /// Of the 179 queries that fell back, the 45 answered `ambiguous` at the allowed headings took
+    /// a per-query median of 0.43x the search time, the 134 completed 1.02x. Outcomes the same on
+    /// all of the two cases' queries, localizable or not (455 + 220), and on the shipped sample.
+    ///
+    /// Measured and not taken: the allowed headings alone, searching the others only when nothing
+    /// fits at all. It halved the 95th percentile (82 ms against 179-189) with the same answers
+    /// on every localizable query tried (the report's 422, every 5th query of the five indoor
+    /// logs, the whole cases), but runner-ups at the headings left out had kept two scans of
+    /// unmapped places from wrong answers: Intel case query 80 (`ambiguous`, margin 0.07, became
+    /// `localized` 12 m off with 0.12) and the shipped sample's query 35 (`not_found` became
+    /// `localized` 17 m off).
     pub fallback_heading_prior: bool,
     /// In `auto`, the fast path answers alone when one of these tiers holds for its `localized` best
     /// (any one suffices); otherwise the fallback runs. More keypoints agreeing on one pose is evidence
@@ -533,8 +541,9 @@ pub struct LocalizeStats {
     /// Share of the fallback's heading steps it searched (0 when it did not run); under 1 when
     /// `LayeringConfig::fallback_heading_prior` left out the headings the prior rules out.
     pub fallback_headings: f64,
-    /// Whether the fallback, finding nothing at the allowed headings, searched the others too.
-    pub fallback_widened: bool,
+    /// Whether the fallback, after the allowed headings, searched the ones the prior rules out
+    /// too (for every answer but one `ambiguous` at the allowed headings).
+    pub fallback_completed: bool,
     /// Share of the scan's keypoints within `keypoint_agreement_radius_m` of a map keypoint at the
     /// best pose; `None` when the check did not apply (too few keypoints, no best pose, off).
     pub keypoint_agreement: Option<f64>,
@@ -761,43 +770,52 @@ impl MapIndex {
                 let points = self.bnb.scan_points(scan);
                 self.bnb.score_pose(&points, &best.map_from_laser) * self.layering.bnb_bound_factor
             });
-        let result = if self.layering.fallback_heading_prior {
-            let within = self.bnb.search_within(scan, bound, &headings);
-            stats.fallback_headings = share_searched(&within);
-            // Nothing fits at the allowed headings (the search found nothing above the fast
-            // path's best, and that best is `not_found`): the prior, not the map, may be what is
-            // wrong (a cluttered scan's walls), so the headings it ruled out are searched too.
-            if within.candidates.is_empty() && self.decide(&candidates).status == Status::NotFound {
-                let outside = self.bnb.search_outside(scan, bound, &headings);
-                stats.fallback_headings += share_searched(&outside);
-                stats.fallback_widened = outside.stats.headings_searched > 0;
-                outside
+        let refine_bnb = |result: &BnbResult, out: &mut Vec<Candidate>| {
+            let poses = result
+                .candidates
+                .iter()
+                .take(self.layering.max_bnb_candidates)
+                .map(|c| c.map_from_laser);
+            self.refine_and_verify(scan, &points, &scan_features, poses, PathName::Bnb, out);
+            self.settle(scan, out);
+        };
+        if self.layering.fallback_heading_prior {
+            // The headings the prior allows first, decided on their own in a copy.
+            let split = self.bnb.search_split(scan, bound, &headings);
+            stats.bnb_ms = elapsed_ms(t);
+            let t = Instant::now();
+            let mut trial = candidates.clone();
+            refine_bnb(split.within(), &mut trial);
+            stats.refine_ms += elapsed_ms(t);
+            if self.decide(&trial).status == Status::Ambiguous {
+                // An abstention stays one: the headings left out could only add runner-ups, or
+                // a better best at a heading the prior rules out.
+                stats.fallback_headings = share_searched(split.within());
+                stats.bnb_candidates = split.within().candidates.len();
+                candidates = trial;
             } else {
-                within
+                // A pose to answer with, or none at all: the search completed to every heading,
+                // so that the answer is the full search's (its runner-ups at the headings the
+                // prior rules out included).
+                let t = Instant::now();
+                let full = self.bnb.search_rest(split);
+                stats.bnb_ms += elapsed_ms(t);
+                stats.fallback_completed = true;
+                stats.fallback_headings = share_searched(&full);
+                stats.bnb_candidates = full.candidates.len();
+                let t = Instant::now();
+                refine_bnb(&full, &mut candidates);
+                stats.refine_ms += elapsed_ms(t);
             }
         } else {
-            let all = self.bnb.search(scan, bound);
-            stats.fallback_headings = share_searched(&all);
-            all
-        };
-        stats.bnb_ms = elapsed_ms(t);
-        stats.bnb_candidates = result.candidates.len();
-        let t = Instant::now();
-        let poses = result
-            .candidates
-            .iter()
-            .take(self.layering.max_bnb_candidates)
-            .map(|c| c.map_from_laser);
-        self.refine_and_verify(
-            scan,
-            &points,
-            &scan_features,
-            poses,
-            PathName::Bnb,
-            &mut candidates,
-        );
-        self.settle(scan, &mut candidates);
-        stats.refine_ms += elapsed_ms(t);
+            let full = self.bnb.search(scan, bound);
+            stats.bnb_ms = elapsed_ms(t);
+            stats.fallback_headings = share_searched(&full);
+            stats.bnb_candidates = full.candidates.len();
+            let t = Instant::now();
+            refine_bnb(&full, &mut candidates);
+            stats.refine_ms += elapsed_ms(t);
+        }
         stats.verified = candidates.len();
         self.answer(scan, &points, &scan_features, &candidates, stats, started)
     }

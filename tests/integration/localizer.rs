@@ -210,44 +210,51 @@ fn a_best_pose_whose_keypoints_miss_the_maps_is_not_localized() {
     assert_eq!(classify(Some(&pose), &truth).0, Outcome::Wrong);
 }
 
-/// The fallback searches the headings the scan's prior allows, and the others only when nothing
-/// fits there. Intel case, measured 2026-12-25: query 286, a cluttered corner, is the one whose
-/// prior rules out its true heading; neither path proposes the truth at the allowed headings, so
-/// the search widens and answers it right, as the search over every heading does. Query 0 falls
-/// back and is answered right at the allowed headings alone.
+/// The fallback searches the headings the scan's prior allows first, and stops there only when the
+/// answer is `ambiguous`. Intel case, measured 2026-12-25: query 19 is ambiguous at the allowed
+/// headings (29 % of them); query 80, a scan of a place the map lacks, has its runner-up at a
+/// heading the prior rules out (at the allowed headings alone it was `localized` 12 m off);
+/// query 286, a cluttered corner, has its true heading ruled out. Every answer is the one of the
+/// search over every heading.
 #[test]
-fn the_fallback_widens_past_the_heading_prior_only_when_nothing_fits() {
+fn the_fallback_stops_at_the_prior_only_for_an_ambiguous_answer() {
     let (dir, grid, scans) = case_map_and_scans("intel");
     let references = read_reference_csv(&dir.join("gt.csv")).unwrap();
     let truth = |index: usize| references.iter().find(|r| r.index == index).unwrap();
     let index = MapIndex::build(&grid, &LocalizerConfig::default()).unwrap();
-    let right = |answer: &Localization, index: usize| {
-        let localized = (answer.status == Status::Localized)
-            .then_some(())
-            .and(answer.map_from_laser);
-        classify(localized.as_ref(), &truth(index).map_from_laser).0 == Outcome::Correct
-    };
-
-    let cluttered = index.localize(&scans[286], Method::Auto);
-    assert!(cluttered.stats.fallback_widened, "{:?}", cluttered.stats);
-    assert!((cluttered.stats.fallback_headings - 1.0).abs() < 1e-9);
-    assert!(right(&cluttered, 286), "{cluttered:?}");
-
-    let plain = index.localize(&scans[0], Method::Auto);
-    assert!(plain.stats.fallback_ran && !plain.stats.fallback_widened);
-    assert!(plain.stats.fallback_headings > 0.0 && plain.stats.fallback_headings < 0.5);
-    assert!(right(&plain, 0), "{plain:?}");
-
+    let queries = [19, 80, 286];
+    let with_prior: Vec<Localization> = queries
+        .iter()
+        .map(|&q| index.localize(&scans[q], Method::Auto))
+        .collect();
     let every_heading = index
         .with_layering(LayeringConfig {
             fallback_heading_prior: false,
             ..LayeringConfig::default()
         })
         .unwrap();
-    let searched_all = every_heading.localize(&scans[286], Method::Auto);
-    assert!(!searched_all.stats.fallback_widened);
-    assert!((searched_all.stats.fallback_headings - 1.0).abs() < 1e-9);
-    assert!(right(&searched_all, 286), "{searched_all:?}");
+    for (&q, answer) in queries.iter().zip(&with_prior) {
+        let full = every_heading.localize(&scans[q], Method::Auto);
+        assert_eq!(answer.status, full.status, "query {q}");
+        assert_eq!(answer.map_from_laser, full.map_from_laser, "query {q}");
+        assert!(answer.stats.fallback_ran, "query {q}");
+        assert!(!full.stats.fallback_completed);
+        assert!((full.stats.fallback_headings - 1.0).abs() < 1e-9);
+    }
+    let [ambiguous, unmapped, cluttered] = &with_prior[..] else {
+        unreachable!()
+    };
+    assert_eq!(ambiguous.status, Status::Ambiguous);
+    assert!(!ambiguous.stats.fallback_completed);
+    assert!(ambiguous.stats.fallback_headings > 0.0 && ambiguous.stats.fallback_headings < 0.5);
+    assert_ne!(unmapped.status, Status::Localized, "{unmapped:?}");
+    assert!(unmapped.stats.fallback_completed);
+    assert!((cluttered.stats.fallback_headings - 1.0).abs() < 1e-9);
+    let localized = (cluttered.status == Status::Localized)
+        .then_some(())
+        .and(cluttered.map_from_laser);
+    let outcome = classify(localized.as_ref(), &truth(286).map_from_laser).0;
+    assert_eq!(outcome, Outcome::Correct, "{cluttered:?}");
 }
 
 /// The same scans from a ROS 2 bag and from a CARMEN log get the same answers: the CARMEN reader
