@@ -8,8 +8,8 @@
 //! scans", IROS 1994, used here as a filter rather than as an estimate). The fast path drops the
 //! triangle and pair matches whose pose heading the prior rules out before it scores and clusters
 //! them: on the shared buildings most geometric matches are wrong, and most of those are turned.
-//! `auto`'s fallback searches the allowed headings only, widening to the rest when nothing fits
-//! there (`LayeringConfig::fallback_heading_prior`).
+//! `auto`'s fallback searches the allowed headings first and stops there when its answer is
+//! `ambiguous` (`LayeringConfig::fallback_heading_prior`).
 //!
 //! Measured 2026-12-18 with the defaults (the integration test `heading_prior` checks the cases):
 //! on the localizable queries of the five indoor corrected logs and the two cases the true heading
