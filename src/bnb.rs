@@ -833,7 +833,7 @@ impl BnbMatcher {
         centre_map: &Point2<f64>,
         initial_bound: Option<f64>,
     ) -> BnbResult {
-        self.search_in(scan, centre_map, initial_bound, &HeadingMask::all(), true)
+        self.search_in(scan, centre_map, initial_bound, &HeadingMask::all())
     }
 
     /// Like [`search`](Self::search), over the heading steps `headings` may allow only (any
@@ -845,18 +845,7 @@ impl BnbMatcher {
         initial_bound: Option<f64>,
         headings: &HeadingMask,
     ) -> BnbResult {
-        self.search_in(scan, &self.centre(), initial_bound, headings, true)
-    }
-
-    /// The heading steps [`search_within`](Self::search_within) leaves out, searched alone: the
-    /// two together search every step once.
-    pub fn search_outside(
-        &self,
-        scan: &Scan,
-        initial_bound: Option<f64>,
-        headings: &HeadingMask,
-    ) -> BnbResult {
-        self.search_in(scan, &self.centre(), initial_bound, headings, false)
+        self.search_in(scan, &self.centre(), initial_bound, headings)
     }
 
     /// The map-frame centre of the grid.
@@ -868,14 +857,13 @@ impl BnbMatcher {
         self.map_from_grid * centre
     }
 
-    /// The search over the heading steps `headings` may allow (`inside`) or those it rules out.
+    /// The search over the heading steps `headings` may allow.
     fn search_in(
         &self,
         scan: &Scan,
         centre_map: &Point2<f64>,
         initial_bound: Option<f64>,
         headings: &HeadingMask,
-        inside: bool,
     ) -> BnbResult {
         let started = Instant::now();
         let (space, status) = self.prepare(scan, centre_map, initial_bound);
@@ -884,7 +872,7 @@ impl BnbMatcher {
             result.elapsed = started.elapsed();
             return result;
         }
-        let steps = self.searched_headings(&space, headings, inside);
+        let steps = self.searched_headings(&space, headings, true);
         let leaves = self.search_steps(&space, steps, space.threshold_sum, &mut result.stats);
         self.finish(&space, leaves, result, started)
     }
@@ -1655,26 +1643,6 @@ mod tests {
                     "bins {first}+{len}, bound {bound}"
                 );
             }
-            // The steps left out are searched by `search_outside`, and the two share none.
-            let outside = matcher.search_outside(&scan, None, &mask);
-            assert_eq!(
-                within.stats.headings_searched + outside.stats.headings_searched,
-                all.stats.headings
-            );
-            for c in &outside.candidates {
-                let theta = c.map_from_laser.rotation.angle();
-                assert!(
-                    !mask.allows_any(theta - half_step, 2.0 * half_step),
-                    "{theta}"
-                );
-            }
-            // The best of all is the best of the two.
-            let best_of_two = [&within, &outside]
-                .into_iter()
-                .filter_map(|r| r.best())
-                .max_by(|a, b| a.score.total_cmp(&b.score))
-                .map(|c| c.score);
-            assert_eq!(best_of_two, all.best().map(|c| c.score));
         }
         assert!(searched_some);
     }
