@@ -332,6 +332,11 @@ impl PriorSplit {
     pub fn within(&self) -> &BnbResult {
         &self.within
     }
+
+    /// Whether the allowed heading steps were all of them (the first half is the full search).
+    pub fn is_complete(&self) -> bool {
+        self.rest.is_empty()
+    }
 }
 
 /// What a search returns.
@@ -1631,6 +1636,7 @@ mod tests {
             // Split in two, the search is the full one.
             let split = matcher.search_split(&scan, None, &mask);
             assert_eq!(split.within().candidates, within.candidates);
+            assert_eq!(split.is_complete(), len == 180);
             let whole = matcher.search_rest(split);
             assert_eq!(whole.candidates, all.candidates, "bins {first}+{len}");
             assert_eq!(whole.stats.headings_searched, all.stats.headings);

@@ -787,9 +787,10 @@ impl MapIndex {
             let mut trial = candidates.clone();
             refine_bnb(split.within(), &mut trial);
             stats.refine_ms += elapsed_ms(t);
-            if self.decide(&trial).status == Status::Ambiguous {
+            if split.is_complete() || self.decide(&trial).status == Status::Ambiguous {
                 // An abstention stays one: the headings left out could only add runner-ups, or
-                // a better best at a heading the prior rules out.
+                // a better best at a heading the prior rules out. (With none left out, the
+                // search was the full one.)
                 stats.fallback_headings = share_searched(split.within());
                 stats.bnb_candidates = split.within().candidates.len();
                 candidates = trial;
