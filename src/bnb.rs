@@ -333,6 +333,11 @@ impl PriorSplit {
         &self.within
     }
 
+    /// The search over the allowed heading steps alone.
+    pub fn into_within(self) -> BnbResult {
+        self.within
+    }
+
     /// Whether the allowed heading steps were all of them (the first half is the full search).
     pub fn is_complete(&self) -> bool {
         self.rest.is_empty()
@@ -838,7 +843,16 @@ impl BnbMatcher {
         centre_map: &Point2<f64>,
         initial_bound: Option<f64>,
     ) -> BnbResult {
-        self.search_in(scan, centre_map, initial_bound, &HeadingMask::all())
+        let started = Instant::now();
+        let (space, status) = self.prepare(scan, centre_map, initial_bound);
+        let mut result = self.empty_result(&space, status);
+        if status.is_some() {
+            result.elapsed = started.elapsed();
+            return result;
+        }
+        let steps = (0..space.offsets.len()).collect();
+        let mut leaves = self.search_steps(&space, steps, space.threshold_sum, &mut result.stats);
+        self.finish(&space, &mut leaves, result, started)
     }
 
     /// Like [`search`](Self::search), over the heading steps `headings` may allow only (any
@@ -850,7 +864,8 @@ impl BnbMatcher {
         initial_bound: Option<f64>,
         headings: &HeadingMask,
     ) -> BnbResult {
-        self.search_in(scan, &self.centre(), initial_bound, headings)
+        self.search_split(scan, initial_bound, headings)
+            .into_within()
     }
 
     /// The map-frame centre of the grid.
@@ -860,26 +875,6 @@ impl BnbMatcher {
             self.height as f64 * self.resolution_m / 2.0,
         );
         self.map_from_grid * centre
-    }
-
-    /// The search over the heading steps `headings` may allow.
-    fn search_in(
-        &self,
-        scan: &Scan,
-        centre_map: &Point2<f64>,
-        initial_bound: Option<f64>,
-        headings: &HeadingMask,
-    ) -> BnbResult {
-        let started = Instant::now();
-        let (space, status) = self.prepare(scan, centre_map, initial_bound);
-        let mut result = self.empty_result(&space, status);
-        if status.is_some() {
-            result.elapsed = started.elapsed();
-            return result;
-        }
-        let steps = self.searched_headings(&space, headings, true);
-        let leaves = self.search_steps(&space, steps, space.threshold_sum, &mut result.stats);
-        self.finish(&space, leaves, result, started)
     }
 
     /// The first half of a search split by a heading prior: the heading steps `headings` may allow
@@ -905,8 +900,10 @@ impl BnbMatcher {
         }
         let steps = self.searched_headings(&space, headings, true);
         let rest = self.searched_headings(&space, headings, false);
-        let leaves = self.search_steps(&space, steps, space.threshold_sum, &mut within.stats);
-        let within = self.finish(&space, leaves.clone(), within, started);
+        let mut leaves = self.search_steps(&space, steps, space.threshold_sum, &mut within.stats);
+        // The leaves `finish` keeps (sorted, best first, none under this half's runner-up floor)
+        // hold every one the whole search can pick: its floor is at least this half's.
+        let within = self.finish(&space, &mut leaves, within, started);
         PriorSplit {
             space,
             leaves,
@@ -931,20 +928,14 @@ impl BnbMatcher {
         if space.offsets.is_empty() {
             return result;
         }
-        let floor = leaves
-            .iter()
-            .copied()
-            .reduce(|a, b| if b.better_than(&a) { b } else { a })
-            .map_or(space.threshold_sum, |best| {
-                space.runner_up_floor(best.score)
-            });
-        let mut stats = result.stats;
-        let more = self.search_steps(&space, rest, floor, &mut stats);
+        let floor = leaves.first().map_or(space.threshold_sum, |best| {
+            space.runner_up_floor(best.score)
+        });
+        let more = self.search_steps(&space, rest, floor, &mut result.stats);
         leaves.extend(more);
-        let elapsed = result.elapsed;
-        result.stats = stats;
-        let mut result = self.finish(&space, leaves, result, started);
-        result.elapsed += elapsed;
+        let first_half = result.elapsed;
+        let mut result = self.finish(&space, &mut leaves, result, started);
+        result.elapsed += first_half;
         result
     }
 
@@ -1030,7 +1021,7 @@ impl BnbMatcher {
         result.stats.leaves_scored = (searched.len() as u64)
             * ((space.col_max - space.col_min + 1) as u64)
             * ((space.row_max - space.row_min + 1) as u64);
-        let leaves: Vec<Node> = searched
+        let mut leaves: Vec<Node> = searched
             .into_par_iter()
             .flat_map_iter(|h| {
                 let mut out = Vec::new();
@@ -1051,7 +1042,7 @@ impl BnbMatcher {
                 out
             })
             .collect();
-        self.finish(&space, leaves, result, started)
+        self.finish(&space, &mut leaves, result, started)
     }
 
     /// The heading steps of `space` that `headings` may allow (`inside`), or the others: a grid
@@ -1075,7 +1066,7 @@ impl BnbMatcher {
     fn finish(
         &self,
         space: &SearchSpace,
-        mut leaves: Vec<Node>,
+        leaves: &mut Vec<Node>,
         mut result: BnbResult,
         started: Instant,
     ) -> BnbResult {
@@ -1084,7 +1075,7 @@ impl BnbMatcher {
         if let Some(best) = picks.first() {
             let floor = space.runner_up_floor(best.score);
             leaves.retain(|l| l.score >= floor);
-            space.greedy_distinct(&leaves, &mut picks, self.config.max_candidates_returned);
+            space.greedy_distinct(leaves, &mut picks, self.config.max_candidates_returned);
         }
         result.candidates = picks.iter().map(|n| self.candidate(space, n)).collect();
         result.status = if result.candidates.is_empty() {

@@ -779,43 +779,42 @@ impl MapIndex {
             self.refine_and_verify(scan, &points, &scan_features, poses, PathName::Bnb, out);
             self.settle(scan, out);
         };
-        if self.layering.fallback_heading_prior {
+        // The search's result and, when the fallback stops at the prior's headings, the
+        // candidates already refined and settled there.
+        let mut trial_ms = 0.0;
+        let (result, settled) = if self.layering.fallback_heading_prior {
             // The headings the prior allows first, decided on their own in a copy.
             let split = self.bnb.search_split(scan, bound, &headings);
-            stats.bnb_ms = elapsed_ms(t);
-            let t = Instant::now();
+            let refining = Instant::now();
             let mut trial = candidates.clone();
             refine_bnb(split.within(), &mut trial);
-            stats.refine_ms += elapsed_ms(t);
+            trial_ms = elapsed_ms(refining);
             if split.is_complete() || self.decide(&trial).status == Status::Ambiguous {
                 // An abstention stays one: the headings left out could only add runner-ups, or
                 // a better best at a heading the prior rules out. (With none left out, the
                 // search was the full one.)
-                stats.fallback_headings = share_searched(split.within());
-                stats.bnb_candidates = split.within().candidates.len();
-                candidates = trial;
+                (split.into_within(), Some(trial))
             } else {
                 // A pose to answer with, or none at all: the search completed to every heading,
                 // so that the answer is the full search's (its runner-ups at the headings the
                 // prior rules out included).
-                let t = Instant::now();
-                let full = self.bnb.search_rest(split);
-                stats.bnb_ms += elapsed_ms(t);
                 stats.fallback_completed = true;
-                stats.fallback_headings = share_searched(&full);
-                stats.bnb_candidates = full.candidates.len();
-                let t = Instant::now();
-                refine_bnb(&full, &mut candidates);
-                stats.refine_ms += elapsed_ms(t);
+                (self.bnb.search_rest(split), None)
             }
         } else {
-            let full = self.bnb.search(scan, bound);
-            stats.bnb_ms = elapsed_ms(t);
-            stats.fallback_headings = share_searched(&full);
-            stats.bnb_candidates = full.candidates.len();
-            let t = Instant::now();
-            refine_bnb(&full, &mut candidates);
-            stats.refine_ms += elapsed_ms(t);
+            (self.bnb.search(scan, bound), None)
+        };
+        stats.bnb_ms = elapsed_ms(t) - trial_ms;
+        stats.refine_ms += trial_ms;
+        stats.fallback_headings = share_searched(&result);
+        stats.bnb_candidates = result.candidates.len();
+        match settled {
+            Some(trial) => candidates = trial,
+            None => {
+                let t = Instant::now();
+                refine_bnb(&result, &mut candidates);
+                stats.refine_ms += elapsed_ms(t);
+            }
         }
         stats.verified = candidates.len();
         self.answer(scan, &points, &scan_features, &candidates, stats, started)
