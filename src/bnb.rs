@@ -844,12 +844,11 @@ impl BnbMatcher {
         initial_bound: Option<f64>,
     ) -> BnbResult {
         let started = Instant::now();
-        let (space, status) = self.prepare(scan, centre_map, initial_bound);
-        let mut result = self.empty_result(&space, status);
-        if status.is_some() {
-            result.elapsed = started.elapsed();
-            return result;
-        }
+        let (space, result) = self.begin(scan, centre_map, initial_bound, started);
+        let mut result = match result {
+            Ok(result) => result,
+            Err(done) => return done,
+        };
         let steps = (0..space.offsets.len()).collect();
         let mut leaves = self.search_steps(&space, steps, space.threshold_sum, &mut result.stats);
         self.finish(&space, &mut leaves, result, started)
@@ -887,17 +886,18 @@ impl BnbMatcher {
         headings: &HeadingMask,
     ) -> PriorSplit {
         let started = Instant::now();
-        let (space, status) = self.prepare(scan, &self.centre(), initial_bound);
-        let mut within = self.empty_result(&space, status);
-        if status.is_some() {
-            within.elapsed = started.elapsed();
-            return PriorSplit {
-                space,
-                leaves: Vec::new(),
-                rest: Vec::new(),
-                within,
-            };
-        }
+        let (space, within) = self.begin(scan, &self.centre(), initial_bound, started);
+        let mut within = match within {
+            Ok(within) => within,
+            Err(within) => {
+                return PriorSplit {
+                    space,
+                    leaves: Vec::new(),
+                    rest: Vec::new(),
+                    within,
+                }
+            }
+        };
         let steps = self.searched_headings(&space, headings, true);
         let rest = self.searched_headings(&space, headings, false);
         let mut leaves = self.search_steps(&space, steps, space.threshold_sum, &mut within.stats);
@@ -1010,12 +1010,11 @@ impl BnbMatcher {
         headings: &HeadingMask,
     ) -> BnbResult {
         let started = Instant::now();
-        let (space, status) = self.prepare(scan, &self.centre(), initial_bound);
-        let mut result = self.empty_result(&space, status);
-        if status.is_some() {
-            result.elapsed = started.elapsed();
-            return result;
-        }
+        let (space, result) = self.begin(scan, &self.centre(), initial_bound, started);
+        let mut result = match result {
+            Ok(result) => result,
+            Err(done) => return done,
+        };
         let searched = self.searched_headings(&space, headings, true);
         result.stats.headings_searched = searched.len();
         result.stats.leaves_scored = (searched.len() as u64)
@@ -1085,6 +1084,25 @@ impl BnbMatcher {
         };
         result.elapsed = started.elapsed();
         result
+    }
+
+    /// The start shared by every search: its space ([`prepare`](Self::prepare)) and its empty
+    /// result, `Ok` to search from, or `Err` already finished (timed from `started`) when there is
+    /// nothing to search.
+    fn begin(
+        &self,
+        scan: &Scan,
+        centre_map: &Point2<f64>,
+        initial_bound: Option<f64>,
+        started: Instant,
+    ) -> (SearchSpace, Result<BnbResult, BnbResult>) {
+        let (space, status) = self.prepare(scan, centre_map, initial_bound);
+        let mut result = self.empty_result(&space, status);
+        if status.is_some() {
+            result.elapsed = started.elapsed();
+            return (space, Err(result));
+        }
+        (space, Ok(result))
     }
 
     /// Points, headings, window and threshold of one search; `Some(status)` when there is nothing

@@ -480,6 +480,8 @@ pub struct IndexStats {
     pub map_keypoints: usize,
     /// Triangles indexed.
     pub map_triangles: usize,
+    /// Keypoint pairs indexed.
+    pub map_pairs: usize,
     /// Occupied points indexed for ICP.
     pub map_points: usize,
 }
@@ -670,6 +672,7 @@ impl MapIndex {
             viewpoint_spacing_m: features.stats().viewpoint_spacing_m,
             map_keypoints: features.keypoints().len(),
             map_triangles: features.stats().triangles,
+            map_pairs: features.stats().pairs,
             map_points,
         };
         Ok(Self {

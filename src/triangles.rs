@@ -805,7 +805,13 @@ impl MapFeatures {
         let (min, max) = (config.min_side_m, config.max_side_m);
         let in_range = |d: f64| (min..=max).contains(&d);
         let dist = |a: usize, b: usize| (keypoints[a].position_m - keypoints[b].position_m).norm();
-        // Pairs: every in-range pair seen together from some viewpoint, once.
+        // Pairs: every in-range pair seen together from some viewpoint, once. Not capped per view:
+        // pairs only among a view's nearest 40-64 keypoints (2026-12-25, one thread) changed few
+        // answers (the ACES case's `cif` 82 right / 1 wrong -> 82-83 / 0-1, the Infinite
+        // Corridor's every 5th `auto` 40 / 3 -> 39-40 / 2; at 24-32 the ACES case lost 2-3 right
+        // and gained 2-5 wrong) and neither freiburg-campus's indexing time (0.70x its pairs at
+        // 48) nor a measurable query time: a look-up reads the pairs of the whole map near its
+        // key, so its cost grows with the map's area, not with a view's keypoints.
         let mut pair_ids: Vec<(u32, u32)> = Vec::new();
         let mut triple_ids: Vec<[u32; 3]> = Vec::new();
         for (origin, ids) in views {
