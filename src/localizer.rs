@@ -540,6 +540,8 @@ pub struct LocalizeStats {
     pub headings_allowed: f64,
     /// Triangle and pair matches the heading prior dropped.
     pub turned_away: usize,
+    /// Pair matches `TriangleConfig::max_pair_matches` left out.
+    pub pair_matches_left_out: usize,
     /// Share of the fallback's heading steps it searched (0 when it did not run); under 1 when
     /// `LayeringConfig::fallback_heading_prior` left out the headings the prior rules out.
     pub fallback_headings: f64,
@@ -731,6 +733,7 @@ impl MapIndex {
             let (hypotheses, found) = self.features.hypotheses_within(&descriptors, &headings);
             stats.headings_allowed = headings.share();
             stats.turned_away = found.turned_away;
+            stats.pair_matches_left_out = found.pair_matches_left_out;
             stats.cif_hypotheses = hypotheses.len();
             let poses = self.refinement_order(scan, &hypotheses);
             stats.hypotheses_ms = elapsed_ms(t);

@@ -156,6 +156,28 @@ pub struct TriangleConfig {
     /// 0.4 again with the ICP phases (2026-12-18, afternoon): every 2nd query of the five logs
     /// (1225) `auto` 1019 / 19 against 1023 / 19, the whole cases 365 / 3 against 368 / 2.
     pub min_pair_score: f64,
+    /// A scan pair's look-up proposes from at most this many of its matches (those past the
+    /// sides, the directions, the heading prior and `min_pair_score`), the best by their
+    /// descriptor bound ([`crate::cif::Signature`], within 0.03 of the score). Default 128.
+    ///
+    /// A look-up reads the pairs of the whole map near its key, so its matches, their fits and
+    /// their clustering grow with the map's area: a mean of 22 matches per look-up on the Intel
+    /// case, 55 on the ACES case and 390 on simulated scans of the Willow Garage map (`eval
+    /// --simulate`, 1.15 million map pairs), whose fast path took 8x the Intel map's time.
+    /// Measured 2026-12-25 (`cif`, one thread; time as per-query ratio medians between two
+    /// indexes of one map, the queries alternated between them; right / wrong of the localizable):
+    /// - Willow, 100 simulated scans: 0.685x at 128 (26.5 -> 17.8 ms), 0.869x at 256, 0.554x at
+    ///   64; 94 / 0 with no cap and at 128, 93 / 0 at 64.
+    /// - The Intel case: no look-up over 128 (2510 matches left out at 64), the same answers.
+    /// - The ACES case: 0.99x at 128 and 64; 82 / 1 with no cap and at 128, 83 / 2 at 64.
+    /// - Every query of the Infinite Corridor's second half: 185 / 22 with no cap, 186 / 21 at
+    ///   128, 180 / 23 at 64.
+    /// - freiburg-campus (2.4 million map pairs), every query of its second half: 0.58x at 128
+    ///   (75.7 -> 43.1 ms); every 2nd, 106 / 2 with no cap, 104 / 2 at 256, 101 / 2 at 128; `auto`
+    ///   on every 6th 48 / 0 with no cap, 49 / 0 at 128.
+    /// - The report's 422 queries (`auto`, `cif`, `bnb`): every outcome the same; 3 of the 1266
+    ///   answers' poses moved (by up to 0.12 m, right before and after).
+    pub max_pair_matches: usize,
     /// A proposal scoring below this (the mean histogram intersection of its descriptor pairs) adds
     /// its vote and support to the first cluster within the tolerances that a better proposal
     /// founded, and founds none: low-scored matches carry support (see `min_pair_score`), but a pose
@@ -204,6 +226,7 @@ impl Default for TriangleConfig {
             max_triangle_keypoints: 10,
             use_pairs: true,
             min_pair_score: 0.0,
+            max_pair_matches: 128,
             min_founding_score: 0.6,
             cluster_distance_m: 0.3,
             cluster_angle_rad: 3f64.to_radians(),
@@ -275,6 +298,9 @@ impl TriangleConfig {
         }
         if !(0.0..=1.0).contains(&self.min_pair_score) {
             return err("min_pair_score", "must be in [0, 1]");
+        }
+        if self.max_pair_matches == 0 {
+            return err("max_pair_matches", "must be at least 1");
         }
         if !(0.0..=1.0).contains(&self.min_founding_score) {
             return err("min_founding_score", "must be in [0, 1]");
@@ -622,6 +648,8 @@ pub struct HypothesisStats {
     /// Matches that passed sides and directions but whose heading the prior rules out (of the map
     /// pairs read: a pair bucket whose headings the prior rules out as a whole is not read).
     pub turned_away: usize,
+    /// Pair matches left out by `max_pair_matches` (the look-ups' worst by descriptor bound).
+    pub pair_matches_left_out: usize,
     /// Clusters of proposals.
     pub clusters: usize,
     /// Hypotheses returned.
@@ -1130,6 +1158,8 @@ impl MapFeatures {
             // in this pipeline: 0.966-0.973). Under callgrind the pipeline costs 1.02x the
             // instructions and 1.07x the mispredicted branches of the shipped sample.
             let (mut ranges, mut next_ranges) = (Vec::new(), Vec::new());
+            // A look-up's matches (descriptor bound, map keypoints), reused across look-ups.
+            let mut matches: Vec<(f64, [usize; 2])> = Vec::new();
             for first in lookups.iter().take(2) {
                 self.pairs.prefetch_starts(&first.lookup);
             }
@@ -1154,6 +1184,7 @@ impl MapFeatures {
                             ..
                         },
                 } = lookups[k];
+                matches.clear();
                 self.pairs.visit(&ranges, |pair| {
                     stats.lookups += 1;
                     if (pair.distance_m as f64 - d).abs() > tol
@@ -1168,14 +1199,17 @@ impl MapFeatures {
                         return;
                     }
                     let m = pair.ends.map(|e| e as usize);
-                    let matched = [(s, m[0]), (t, m[1])];
                     // A match whose bound is under `min_founding_score` can only join a
                     // cluster: it is scored when the clustering finds it near one (most
                     // are near none, and their descriptors are never read).
-                    let bound = similarity.pair_bound(matched);
-                    if bound < c.min_pair_score {
-                        return;
+                    let bound = similarity.pair_bound([(s, m[0]), (t, m[1])]);
+                    if bound >= c.min_pair_score {
+                        matches.push((bound, m));
                     }
+                });
+                stats.pair_matches_left_out += keep_best(&mut matches, c.max_pair_matches);
+                for &(bound, m) in &matches {
+                    let matched = [(s, m[0]), (t, m[1])];
                     // No direction check after the fit: with two points its rotation is the
                     // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
                     // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
@@ -1183,16 +1217,16 @@ impl MapFeatures {
                         &[point(s), point(t)],
                         &[self.positions[m[0]], self.positions[m[1]]],
                     ) else {
-                        return;
+                        continue;
                     };
                     if bound < c.min_founding_score {
                         stats.candidates += 1;
                         proposals.push_unscored(&map_from_laser, matched);
-                        return;
+                        continue;
                     }
                     let score = similarity.pair_score(matched);
                     if score < c.min_pair_score {
-                        return;
+                        continue;
                     }
                     stats.candidates += 1;
                     proposals.push(Proposal {
@@ -1201,7 +1235,7 @@ impl MapFeatures {
                         source: HypothesisSource::Pair,
                         correspondences: [(s, m[0]), (t, m[1]), (usize::MAX, usize::MAX)],
                     });
-                });
+                }
                 std::mem::swap(&mut ranges, &mut next_ranges);
             }
         }
@@ -1548,6 +1582,29 @@ impl<'a> SimilarityMemo<'a> {
         }
         f64::from(*slot)
     }
+}
+
+/// Keeps the `cap` best of a look-up's `matches` by their descriptor bound (ties at the cut in
+/// look-up order), in look-up order, and returns how many it left out.
+fn keep_best(matches: &mut Vec<(f64, [usize; 2])>, cap: usize) -> usize {
+    if matches.len() <= cap {
+        return 0;
+    }
+    let mut bounds: Vec<f64> = matches.iter().map(|m| m.0).collect();
+    let cut = *bounds
+        .select_nth_unstable_by(cap.max(1) - 1, |a, b| b.total_cmp(a))
+        .1;
+    let mut ties = cap - matches.iter().filter(|m| m.0 > cut).count();
+    let before = matches.len();
+    matches.retain(|m| {
+        if m.0 > cut {
+            return true;
+        }
+        let keep = m.0 == cut && ties > 0;
+        ties -= usize::from(keep);
+        keep
+    });
+    before - matches.len()
 }
 
 /// A scan's proposals, split as they come by `min_founding_score`: the founders, sorted and
@@ -2552,6 +2609,32 @@ mod tests {
     /// On the shipped Intel map and queries: the pair matches scored lazily (see
     /// [`Signature`]) give the hypotheses of matches all scored as they are found, bit for bit
     /// (their supports are sums in the same order).
+    #[test]
+    fn a_capped_look_up_keeps_its_best_matches_in_their_order() {
+        let bounds = [0.5, 0.9, 0.7, 0.7, 0.2, 0.7, 0.8];
+        let all: Vec<(f64, [usize; 2])> = bounds
+            .iter()
+            .enumerate()
+            .map(|(i, &b)| (b, [i, i + 10]))
+            .collect();
+        let kept = |cap: usize| {
+            let mut m = all.clone();
+            let left_out = keep_best(&mut m, cap);
+            assert_eq!(left_out + m.len(), all.len());
+            m.iter().map(|(_, [i, _])| *i).collect::<Vec<_>>()
+        };
+        // Under or at the cap nothing moves.
+        assert_eq!(kept(7), (0..7).collect::<Vec<_>>());
+        assert_eq!(kept(100), (0..7).collect::<Vec<_>>());
+        // 0.9, 0.8, then the ties at 0.7 in look-up order as far as the cap goes.
+        assert_eq!(kept(1), vec![1]);
+        assert_eq!(kept(2), vec![1, 6]);
+        assert_eq!(kept(3), vec![1, 2, 6]);
+        assert_eq!(kept(4), vec![1, 2, 3, 6]);
+        assert_eq!(kept(5), vec![1, 2, 3, 5, 6]);
+        assert_eq!(kept(6), vec![0, 1, 2, 3, 5, 6]);
+    }
+
     #[test]
     fn signature_bounds_change_no_hypothesis() {
         use crate::keypoints::{KeypointConfig, KeypointDetector};

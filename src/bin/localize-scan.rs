@@ -8,6 +8,7 @@ use cifloc::build_map::{build_map, BuildMapConfig};
 use cifloc::eval::cases::{self, EvalCase};
 use cifloc::eval::report;
 use cifloc::eval::run::{self, Progress, Selection};
+use cifloc::eval::simulate::SimulationConfig;
 use cifloc::geometry::heading;
 use cifloc::io::{self, map_server, ScanRecord, ScanSourceKind};
 use cifloc::localizer::{Localization, LocalizerConfig, MapIndex, Method as LocalizeMethod};
@@ -119,6 +120,32 @@ struct EvalArgs {
     /// Name of your case in the tables (default: the map file's stem).
     #[arg(long)]
     name: Option<String>,
+    /// A map_server map with no scans of its own: queries are simulated on it, ray-cast from random
+    /// free poses, their true poses the references (repeatable). Cleaner than real scans: the
+    /// accuracy is an upper bound, the time is the map's.
+    #[arg(long, value_name = "MAP.yaml")]
+    simulate: Vec<PathBuf>,
+    /// Simulated queries per --simulate map [default: 100].
+    #[arg(long, value_name = "N")]
+    sim_queries: Option<usize>,
+    /// Beams of a simulated scan [default: 181].
+    #[arg(long, value_name = "N")]
+    sim_beams: Option<usize>,
+    /// Field of view of a simulated scan, centred on the heading [degrees; default: 180].
+    #[arg(long, value_name = "DEGREES")]
+    sim_fov: Option<f64>,
+    /// Range limit of a simulated scan [m; default: 30].
+    #[arg(long, value_name = "METRES")]
+    sim_range: Option<f64>,
+    /// Standard deviation of a simulated range's Gaussian noise [m; default: 0.01].
+    #[arg(long, value_name = "METRES")]
+    sim_noise: Option<f64>,
+    /// Smallest distance of a simulated laser pose from a wall [m; default: 0.4].
+    #[arg(long, value_name = "METRES")]
+    sim_clearance: Option<f64>,
+    /// Seed of the simulated poses and noise [default: 1].
+    #[arg(long)]
+    sim_seed: Option<u64>,
     /// A TUM reference pose matches the scan of the nearest stamp within this many seconds.
     #[arg(long, default_value_t = cases::DEFAULT_STAMP_TOLERANCE_S, value_name = "SECONDS")]
     stamp_tolerance: f64,
@@ -484,9 +511,10 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
     if args.topic.is_some() && user_case.is_none() {
         bail!("--topic applies to --scans of a case given with --map, --scans and --gt");
     }
-    if logs.is_empty() && args.case.is_empty() && user_case.is_none() {
-        bail!("give --log CORRECTED_LOG, --all DIR, --case DIR (several allowed) or --map, --scans and --gt");
+    if logs.is_empty() && args.case.is_empty() && user_case.is_none() && args.simulate.is_empty() {
+        bail!("give --log CORRECTED_LOG, --all DIR, --case DIR (several allowed), --map, --scans and --gt, or --simulate MAP.yaml");
     }
+    let simulation = simulation_config(args);
     if args.stamp_tolerance.is_nan() || args.stamp_tolerance < 0.0 {
         bail!("--stamp-tolerance must be a number of seconds >= 0");
     }
@@ -510,19 +538,20 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
     // Cases are built and evaluated one at a time, so only one map and its index are held at once
     // beside the results.
     let mut sources: Vec<Box<dyn Fn() -> Result<EvalCase>>> = Vec::new();
-    // Per source, the file MCL's odometry comes from and whether it is a corrected log.
-    let mut odometry_sources: Vec<(PathBuf, bool)> = Vec::new();
+    // Per source, the file MCL's odometry comes from and whether it is a corrected log (none for
+    // simulated queries).
+    let mut odometry_sources: Vec<Option<(PathBuf, bool)>> = Vec::new();
     let message = &bar.0;
     for log in &logs {
         sources.push(Box::new(move || {
             message.set_message(format!("{}: building the map", cases::building_name(log)));
             Ok(cases::case_from_log(log)?)
         }));
-        odometry_sources.push((log.clone(), true));
+        odometry_sources.push(Some((log.clone(), true)));
     }
     for dir in &args.case {
         sources.push(Box::new(move || Ok(cases::case_from_dir(dir)?)));
-        odometry_sources.push((case_queries_path(dir), false));
+        odometry_sources.push(Some((case_queries_path(dir), false)));
     }
     if let Some((map, scans, gt)) = user_case {
         let name = args.name.clone().unwrap_or_else(|| {
@@ -539,17 +568,31 @@ fn run_eval(args: &EvalArgs) -> Result<()> {
                 args.stamp_tolerance,
             )?)
         }));
-        odometry_sources.push((scans.clone(), false));
+        odometry_sources.push(Some((scans.clone(), false)));
+    }
+    for map in &args.simulate {
+        let name = format!(
+            "sim {}",
+            map.file_stem()
+                .map_or("map".into(), |s| s.to_string_lossy().into_owned())
+        );
+        sources.push(Box::new(move || {
+            let grid = map_server::read_map(map)?.grid;
+            cifloc::eval::simulate::case_from_simulation(&name, grid, &simulation)
+                .with_context(|| format!("{}: simulating queries", map.display()))
+        }));
+        odometry_sources.push(None);
     }
     let mcl_config = load_mcl_config(args.mcl_config.as_deref())?;
     let mut buildings = Vec::new();
     let mut comparisons = Vec::new();
-    for (source, (odometry_path, is_log)) in sources.iter().zip(&odometry_sources) {
+    for (source, odometry) in sources.iter().zip(&odometry_sources) {
         let case = source()?;
         bar.0
             .set_message(format!("{}: indexing the map", case.name));
         let building = run::evaluate_case(case, &config, &methods, &selection, &bar)?;
-        if args.mcl_starts > 0 {
+        // MCL needs the queries' odometry, which simulated queries do not have.
+        if let (true, Some((odometry_path, is_log))) = (args.mcl_starts > 0, odometry) {
             bar.0
                 .set_message(format!("{}: comparing with MCL", building.case.name));
             let mut case = building.case.clone();
@@ -871,6 +914,20 @@ fn load_toml_config<T: serde::de::DeserializeOwned + Default>(
 }
 
 /// The localizer settings.
+/// The `--sim-*` settings over `SimulationConfig`'s defaults (checked when a case is simulated).
+fn simulation_config(args: &EvalArgs) -> SimulationConfig {
+    let d = SimulationConfig::default();
+    SimulationConfig {
+        queries: args.sim_queries.unwrap_or(d.queries),
+        beams: args.sim_beams.unwrap_or(d.beams),
+        field_of_view_rad: args.sim_fov.map_or(d.field_of_view_rad, f64::to_radians),
+        range_max_m: args.sim_range.unwrap_or(d.range_max_m),
+        range_noise_m: args.sim_noise.unwrap_or(d.range_noise_m),
+        clearance_m: args.sim_clearance.unwrap_or(d.clearance_m),
+        seed: args.sim_seed.unwrap_or(d.seed),
+    }
+}
+
 fn load_config(path: Option<&Path>) -> Result<LocalizerConfig> {
     load_toml_config(path, "localizer")
 }

@@ -13,6 +13,7 @@ pub mod machine;
 pub mod mcl_compare;
 pub mod report;
 pub mod run;
+pub mod simulate;
 pub mod svg;
 
 pub use ground_truth::read_reference_csv;

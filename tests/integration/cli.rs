@@ -333,6 +333,51 @@ fn eval_on_a_case_writes_results_that_add_up() {
 }
 
 #[test]
+fn eval_simulates_queries_on_a_map_without_scans() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = run(&[
+        "eval",
+        "--simulate",
+        "maps/intel.yaml",
+        "--sim-queries",
+        "12",
+        "--methods",
+        "cif",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let table = stdout(&out);
+    let row = table
+        .lines()
+        .find(|l| l.starts_with("| sim intel | cif |"))
+        .unwrap_or_else(|| panic!("{table}"));
+    let n: usize = row.split('|').nth(3).unwrap().trim().parse().unwrap();
+    assert!((10..=12).contains(&n), "{row}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("results.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), n);
+    // The fast path alone answers most clean scans of a mapped building right (19 of 20 localizable
+    // with 17 right when written); a broken simulation or localizer would not.
+    let correct = lines.iter().filter(|l| l["outcome"] == "correct").count();
+    assert!(correct * 10 >= n * 6, "{correct} of {n} right");
+    let report = std::fs::read_to_string(dir.path().join("REPORT.md")).unwrap();
+    assert!(report.contains("12 simulated scans (seed 1)"), "{report}");
+
+    // A setting out of range names the map and the setting.
+    let bad = run(&["eval", "--simulate", "maps/intel.yaml", "--sim-beams", "1"]);
+    assert!(!bad.status.success());
+    let message = stderr(&bad);
+    assert!(
+        message.contains("maps/intel.yaml") && message.contains("beams"),
+        "{message}"
+    );
+}
+
+#[test]
 fn the_main_command_takes_its_settings_from_config() {
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("strict.toml");

@@ -287,6 +287,10 @@ fn bad_config_is_rejected() {
             min_pair_score: 1.5,
             ..Default::default()
         },
+        TriangleConfig {
+            max_pair_matches: 0,
+            ..Default::default()
+        },
     ] {
         assert!(MapFeatures::from_keypoints(Vec::new(), &[], &bad).is_err());
     }
