@@ -276,6 +276,30 @@ fn bad_inputs_name_the_file_and_exit_nonzero() {
     }
 }
 
+/// A successful `eval` run's table row that starts with `prefix`, its query count, and the
+/// `results.jsonl` it wrote in `dir` (one line per query of that row, checked).
+fn eval_row_and_results(
+    out: &Output,
+    dir: &Path,
+    prefix: &str,
+) -> (String, usize, Vec<serde_json::Value>) {
+    assert!(out.status.success(), "{}", stderr(out));
+    let table = stdout(out);
+    let row = table
+        .lines()
+        .find(|l| l.starts_with(prefix))
+        .unwrap_or_else(|| panic!("{table}"))
+        .to_string();
+    let n: usize = row.split('|').nth(3).unwrap().trim().parse().unwrap();
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("results.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), n);
+    (row, n, lines)
+}
+
 #[test]
 fn eval_on_a_case_writes_results_that_add_up() {
     let dir = tempfile::tempdir().unwrap();
@@ -289,19 +313,7 @@ fn eval_on_a_case_writes_results_that_add_up() {
         "--out",
         dir.path().to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{}", stderr(&out));
-    let table = stdout(&out);
-    let row = table
-        .lines()
-        .find(|l| l.starts_with("| case intel | auto |"))
-        .unwrap_or_else(|| panic!("{table}"));
-    let n: usize = row.split('|').nth(3).unwrap().trim().parse().unwrap();
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("results.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(lines.len(), n);
+    let (row, n, lines) = eval_row_and_results(&out, dir.path(), "| case intel | auto |");
     // Only localizable queries with index a multiple of 50 were run.
     assert!(lines.iter().all(|l| l["index"].as_u64().unwrap() % 50 == 0));
     // The table's correct share is what the EVAL.md rule gives on the written lines.
@@ -346,20 +358,8 @@ fn eval_simulates_queries_on_a_map_without_scans() {
         "--out",
         dir.path().to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{}", stderr(&out));
-    let table = stdout(&out);
-    let row = table
-        .lines()
-        .find(|l| l.starts_with("| sim intel | cif |"))
-        .unwrap_or_else(|| panic!("{table}"));
-    let n: usize = row.split('|').nth(3).unwrap().trim().parse().unwrap();
+    let (row, n, lines) = eval_row_and_results(&out, dir.path(), "| sim intel | cif |");
     assert!((10..=12).contains(&n), "{row}");
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("results.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(lines.len(), n);
     // The fast path alone answers most clean scans of a mapped building right (19 of 20 localizable
     // with 17 right when written); a broken simulation or localizer would not.
     let correct = lines.iter().filter(|l| l["outcome"] == "correct").count();
