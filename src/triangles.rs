@@ -1160,6 +1160,7 @@ impl MapFeatures {
             let (mut ranges, mut next_ranges) = (Vec::new(), Vec::new());
             // A look-up's matches (descriptor bound, map keypoints), reused across look-ups.
             let mut matches: Vec<(f64, [usize; 2])> = Vec::new();
+            let mut cut_scratch: Vec<f64> = Vec::new();
             for first in lookups.iter().take(2) {
                 self.pairs.prefetch_starts(&first.lookup);
             }
@@ -1207,7 +1208,8 @@ impl MapFeatures {
                         matches.push((bound, m));
                     }
                 });
-                stats.pair_matches_left_out += keep_best(&mut matches, c.max_pair_matches);
+                stats.pair_matches_left_out +=
+                    keep_best(&mut matches, c.max_pair_matches, &mut cut_scratch);
                 for &(bound, m) in &matches {
                     let matched = [(s, m[0]), (t, m[1])];
                     // No direction check after the fit: with two points its rotation is the
@@ -1585,12 +1587,14 @@ impl<'a> SimilarityMemo<'a> {
 }
 
 /// Keeps the `cap` best of a look-up's `matches` by their descriptor bound (ties at the cut in
-/// look-up order), in look-up order, and returns how many it left out.
-fn keep_best(matches: &mut Vec<(f64, [usize; 2])>, cap: usize) -> usize {
+/// look-up order), in look-up order, and returns how many it left out. `bounds` is scratch, reused
+/// across look-ups (on a large map nearly every look-up is capped).
+fn keep_best(matches: &mut Vec<(f64, [usize; 2])>, cap: usize, bounds: &mut Vec<f64>) -> usize {
     if matches.len() <= cap {
         return 0;
     }
-    let mut bounds: Vec<f64> = matches.iter().map(|m| m.0).collect();
+    bounds.clear();
+    bounds.extend(matches.iter().map(|m| m.0));
     let cut = *bounds
         .select_nth_unstable_by(cap.max(1) - 1, |a, b| b.total_cmp(a))
         .1;
@@ -2619,7 +2623,7 @@ mod tests {
             .collect();
         let kept = |cap: usize| {
             let mut m = all.clone();
-            let left_out = keep_best(&mut m, cap);
+            let left_out = keep_best(&mut m, cap, &mut Vec::new());
             assert_eq!(left_out + m.len(), all.len());
             m.iter().map(|(_, [i, _])| *i).collect::<Vec<_>>()
         };

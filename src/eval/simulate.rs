@@ -140,16 +140,19 @@ pub fn case_from_simulation(
             .map(|i| {
                 let beam = pose.rotation
                     * UnitComplex::new(-config.field_of_view_rad / 2.0 + i as f64 * increment);
-                let hit = cast(
+                match cast(
                     &grid,
                     &Point2::from(pose.translation.vector),
                     &(beam * Vector2::x()),
                     config.range_max_m,
-                )?;
-                let noisy = hit + config.range_noise_m * standard_normal(&mut rng);
-                Some(noisy.max(0.0) as f32)
+                ) {
+                    Some(hit) => {
+                        let noisy = hit + config.range_noise_m * standard_normal(&mut rng);
+                        noisy.max(0.0) as f32
+                    }
+                    None => f32::INFINITY,
+                }
             })
-            .map(|r| r.unwrap_or(f32::INFINITY))
             .collect();
         let scan = Scan {
             stamp_s: index as f64,
