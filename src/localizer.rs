@@ -482,6 +482,9 @@ pub struct IndexStats {
     pub map_triangles: usize,
     /// Keypoint pairs indexed.
     pub map_pairs: usize,
+    /// Their records: a pair whose order is ambiguous within the direction tolerance is stored in
+    /// both orders, so that a scan pair is looked up once.
+    pub map_pair_records: usize,
     /// Occupied points indexed for ICP.
     pub map_points: usize,
 }
@@ -675,6 +678,7 @@ impl MapIndex {
             map_keypoints: features.keypoints().len(),
             map_triangles: features.stats().triangles,
             map_pairs: features.stats().pairs,
+            map_pair_records: features.stats().pair_records,
             map_points,
         };
         Ok(Self {

@@ -369,6 +369,17 @@ struct MapPair {
 /// that a look-up's three cells lie side by side, gave no measurable gain; nor did gathering a
 /// look-up's geometric matches and touching their map keypoints' histograms and positions before
 /// scoring them (2026-12-18, late: the same hypotheses, four alternating runs of the cases).
+///
+/// A scan pair is looked up once, in its canonical order ([`orientation`] at least 0), and the
+/// index holds each map pair in every order such a look-up can match ([`may_match_canonical`]):
+/// one, or both where the keypoints' directions leave the order ambiguous within twice the
+/// direction tolerance (1.45x the records of the shipped map). Until 2026-12-25 the index held
+/// each pair once and a scan pair was looked up in both orders: the same matches, each group
+/// capped by `max_pair_matches` as that look-up's was, and every answer the same (the shipped
+/// sample and both whole cases, `cif` and `auto`, bit for bit); the fast path took 0.971x the time
+/// (per-query ratio median, the report's 420 queries of the five indoor logs and the two cases in
+/// one process, the queries alternated between the two indexes, three passes). One cap over both
+/// groups took 0.954x, but changed 5 of those answers.
 #[derive(Debug, Clone)]
 struct PairIndex {
     /// Sorted by bucket, then by ends.
@@ -673,8 +684,11 @@ pub struct MapFeatureStats {
     pub keypoints: usize,
     /// Triangles indexed.
     pub triangles: usize,
-    /// Pairs indexed.
+    /// Keypoint pairs indexed (each once, whether it is stored in one order or both).
     pub pairs: usize,
+    /// Pair records stored: a pair is stored in both orders where its keypoint directions leave
+    /// its canonical order ambiguous within the direction tolerance.
+    pub pair_records: usize,
     /// Heap memory of the index [bytes] (keypoints, triangles, pairs).
     pub memory_bytes: usize,
     /// Wall time of the build [s].
@@ -886,21 +900,30 @@ impl MapFeatures {
 
         let points: Vec<Point2<f64>> = keypoints.iter().map(|k| k.position_m).collect();
         let dirs: Vec<f64> = keypoints.iter().map(|k| k.direction_rad).collect();
+        let record = |a: u32, b: u32| {
+            let (d, ra, rb, base) = pair_invariants(
+                &points[a as usize],
+                dirs[a as usize],
+                &points[b as usize],
+                dirs[b as usize],
+            );
+            MapPair {
+                distance_m: d as f32,
+                ends: [a, b],
+                relative_rad: [ra as f32, rb as f32],
+                base_rad: base as f32,
+            }
+        };
+        // Each pair in every order a scan pair looked up in its canonical order can match: one
+        // order, or both when the directions make the order ambiguous within the tolerance.
         let pairs: Vec<MapPair> = pair_ids
             .iter()
-            .map(|&(a, b)| {
-                let (d, ra, rb, base) = pair_invariants(
-                    &points[a as usize],
-                    dirs[a as usize],
-                    &points[b as usize],
-                    dirs[b as usize],
-                );
-                MapPair {
-                    distance_m: d as f32,
-                    ends: [a, b],
-                    relative_rad: [ra as f32, rb as f32],
-                    base_rad: base as f32,
-                }
+            .flat_map(|&(a, b)| [record(a, b), record(b, a)])
+            .filter(|p| {
+                may_match_canonical(
+                    p.relative_rad.map(f64::from),
+                    config.direction_tolerance_rad,
+                )
             })
             .collect();
         let pairs = PairIndex::new(
@@ -958,7 +981,8 @@ impl MapFeatures {
         let stats = MapFeatureStats {
             keypoints: keypoints.len(),
             triangles: triangles.len(),
-            pairs: pairs.pairs.len(),
+            pairs: pair_ids.len(),
+            pair_records: pairs.pairs.len(),
             memory_bytes,
             ..Default::default()
         };
@@ -1113,8 +1137,9 @@ impl MapFeatures {
         }
 
         if c.use_pairs {
-            // Both orders of every scan pair in range (the map pair is stored one way round), each
-            // a look-up: the scan keypoints `s -> t`, the direction of `s -> t` and the look-up.
+            // Every scan pair in range, once, in its canonical order (the index holds each map pair
+            // in every order that can match it): the scan keypoints `s -> t`, the direction of
+            // `s -> t` and the look-up.
             struct ScanPairLookup {
                 s: usize,
                 t: usize,
@@ -1130,21 +1155,27 @@ impl MapFeatures {
                         continue;
                     }
                     stats.scan_pairs += 1;
-                    for (s, t) in [(a, b), (b, a)] {
-                        let (_, rs, rt, scan_base) =
+                    // One look-up, in the pair's canonical order: the index holds every map
+                    // pair in each order that can match it (see `may_match_canonical`).
+                    let (mut s, mut t) = (a, b);
+                    let (_, mut rs, mut rt, mut scan_base) =
+                        pair_invariants(&point(s), dir(s), &point(t), dir(t));
+                    if orientation([rs, rt]) < 0.0 {
+                        (s, t) = (b, a);
+                        (_, rs, rt, scan_base) =
                             pair_invariants(&point(s), dir(s), &point(t), dir(t));
-                        let lookup = PairLookup {
-                            distance_m: d,
-                            relative_rad: [rs, rt],
-                            bases: allowed_bases(headings, scan_base),
-                        };
-                        lookups.push(ScanPairLookup {
-                            s,
-                            t,
-                            scan_base,
-                            lookup,
-                        });
                     }
+                    let lookup = PairLookup {
+                        distance_m: d,
+                        relative_rad: [rs, rt],
+                        bases: allowed_bases(headings, scan_base),
+                    };
+                    lookups.push(ScanPairLookup {
+                        s,
+                        t,
+                        scan_base,
+                        lookup,
+                    });
                 }
             }
             // A software pipeline over the look-ups, in their order: while look-up `k`'s pairs are
@@ -1158,8 +1189,10 @@ impl MapFeatures {
             // in this pipeline: 0.966-0.973). Under callgrind the pipeline costs 1.02x the
             // instructions and 1.07x the mispredicted branches of the shipped sample.
             let (mut ranges, mut next_ranges) = (Vec::new(), Vec::new());
-            // A look-up's matches (descriptor bound, map keypoints), reused across look-ups.
-            let mut matches: Vec<(f64, [usize; 2])> = Vec::new();
+            // A look-up's matches (descriptor bound, map keypoints) of map pairs stored in their
+            // ends' order and reversed, reused across look-ups.
+            let mut forward: Vec<(f64, [usize; 2])> = Vec::new();
+            let mut reversed: Vec<(f64, [usize; 2])> = Vec::new();
             let mut cut_scratch: Vec<f64> = Vec::new();
             for first in lookups.iter().take(2) {
                 self.pairs.prefetch_starts(&first.lookup);
@@ -1185,7 +1218,13 @@ impl MapFeatures {
                             ..
                         },
                 } = lookups[k];
-                matches.clear();
+                // The matches of the map pairs stored as their ends' order (`ends[0] < ends[1]`)
+                // and of those stored reversed, apart: each is what a look-up of one order of the
+                // scan pair found when the index held one order of each map pair, and is capped
+                // as that look-up's was. The reversed ones are kept as that look-up saw them (the
+                // scan pair `t -> s`, the map pair `ends[1] -> ends[0]`).
+                forward.clear();
+                reversed.clear();
                 self.pairs.visit(&ranges, |pair| {
                     stats.lookups += 1;
                     if (pair.distance_m as f64 - d).abs() > tol
@@ -1205,38 +1244,50 @@ impl MapFeatures {
                     // are near none, and their descriptors are never read).
                     let bound = similarity.pair_bound([(s, m[0]), (t, m[1])]);
                     if bound >= c.min_pair_score {
-                        matches.push((bound, m));
+                        if m[0] < m[1] {
+                            forward.push((bound, m));
+                        } else {
+                            reversed.push((bound, [m[1], m[0]]));
+                        }
                     }
                 });
-                stats.pair_matches_left_out +=
-                    keep_best(&mut matches, c.max_pair_matches, &mut cut_scratch);
-                for &(bound, m) in &matches {
-                    let matched = [(s, m[0]), (t, m[1])];
-                    // No direction check after the fit: with two points its rotation is the
-                    // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
-                    // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
-                    let Some(map_from_laser) = fit_rigid_pair(
-                        &[point(s), point(t)],
-                        &[self.positions[m[0]], self.positions[m[1]]],
-                    ) else {
-                        continue;
-                    };
-                    if bound < c.min_founding_score {
+                // In the order of the look-ups they stand for, `min(s, t) -> max(s, t)` first.
+                let groups = if s < t {
+                    [((s, t), &mut forward), ((t, s), &mut reversed)]
+                } else {
+                    [((t, s), &mut reversed), ((s, t), &mut forward)]
+                };
+                for ((s, t), matches) in groups {
+                    stats.pair_matches_left_out +=
+                        keep_best(matches, c.max_pair_matches, &mut cut_scratch);
+                    for &(bound, m) in matches.iter() {
+                        let matched = [(s, m[0]), (t, m[1])];
+                        // No direction check after the fit: with two points its rotation is the
+                        // turn from `s -> t` to `m0 -> m1`, so `dir(s) + theta - dir(m0)` is
+                        // `rs - relative_rad[0]`, already within `dtol` (up to rounding).
+                        let Some(map_from_laser) = fit_rigid_pair(
+                            &[point(s), point(t)],
+                            &[self.positions[m[0]], self.positions[m[1]]],
+                        ) else {
+                            continue;
+                        };
+                        if bound < c.min_founding_score {
+                            stats.candidates += 1;
+                            proposals.push_unscored(&map_from_laser, matched);
+                            continue;
+                        }
+                        let score = similarity.pair_score(matched);
+                        if score < c.min_pair_score {
+                            continue;
+                        }
                         stats.candidates += 1;
-                        proposals.push_unscored(&map_from_laser, matched);
-                        continue;
+                        proposals.push(Proposal {
+                            map_from_laser,
+                            score,
+                            source: HypothesisSource::Pair,
+                            correspondences: [(s, m[0]), (t, m[1]), (usize::MAX, usize::MAX)],
+                        });
                     }
-                    let score = similarity.pair_score(matched);
-                    if score < c.min_pair_score {
-                        continue;
-                    }
-                    stats.candidates += 1;
-                    proposals.push(Proposal {
-                        map_from_laser,
-                        score,
-                        source: HypothesisSource::Pair,
-                        correspondences: [(s, m[0]), (t, m[1]), (usize::MAX, usize::MAX)],
-                    });
                 }
                 std::mem::swap(&mut ranges, &mut next_ranges);
             }
@@ -2176,6 +2227,23 @@ fn pair_invariants(
     )
 }
 
+/// The orientation of a pair `a -> b` whose keypoint directions relative to it are `relative`:
+/// `wrap(relative[0] - relative[1] + pi)`, the turn from `b`'s direction to `a`'s reversed. It
+/// changes sign with the order (`b -> a`'s relative directions are `a -> b`'s swapped and turned
+/// by pi), so every scan pair has an order in which it is at least 0, its canonical order.
+fn orientation(relative: [f64; 2]) -> f64 {
+    wrap_angle(relative[0] - relative[1] + PI)
+}
+
+/// Whether a map pair's order can match a scan pair in its canonical order: a match's relative
+/// directions are each within `direction_tolerance_rad`, so their orientations are within twice
+/// that (and a rounding's slack) on the circle, and a canonical one lies in `[0, pi]`.
+fn may_match_canonical(relative: [f64; 2], direction_tolerance_rad: f64) -> bool {
+    let u = orientation(relative);
+    let reach = 2.0 * direction_tolerance_rad + 1e-6;
+    !(u > -PI + reach && u < -reach)
+}
+
 fn quantise(x: f64, cell: f64) -> i32 {
     floor_i64(x / cell).clamp(-1_000_000_000, 1_000_000_000) as i32
 }
@@ -2387,6 +2455,7 @@ mod tests {
     use super::*;
     use crate::geometry::pose2;
     use crate::map::{Cell, FREE, OCCUPIED};
+    use std::f64::consts::FRAC_PI_2;
 
     fn pt(x: f64, y: f64) -> Point2<f64> {
         Point2::new(x, y)
@@ -2745,6 +2814,121 @@ mod tests {
         }
         // The point of the buckets: far fewer pairs inspected than a distance window would.
         assert!(inspected < 500 * 5000 / 20, "{inspected}");
+    }
+
+    #[test]
+    fn canonical_look_ups_find_the_matches_of_both_orders() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let (tol, dtol) = (0.2, 20f64.to_radians());
+        // Keypoints of a 30 m square, their directions at random or on a few right angles (the
+        // ambiguous orders of a rectangular building).
+        let points: Vec<(Point2<f64>, f64)> = (0..300)
+            .map(|i| {
+                let p = pt(rng.random_range(0.0..30.0), rng.random_range(0.0..30.0));
+                let dir = if i % 2 == 0 {
+                    rng.random_range(-PI..PI)
+                } else {
+                    f64::from(rng.random_range(-2..2)) * FRAC_PI_2 + rng.random_range(-0.05..0.05)
+                };
+                (p, dir)
+            })
+            .collect();
+        let record = |a: usize, b: usize| {
+            let ((pa, da), (pb, db)) = (points[a], points[b]);
+            let (d, ra, rb, base) = pair_invariants(&pa, da, &pb, db);
+            MapPair {
+                distance_m: d as f32,
+                ends: [a as u32, b as u32],
+                relative_rad: [ra as f32, rb as f32],
+                base_rad: base as f32,
+            }
+        };
+        let mut one_order = Vec::new();
+        for a in 0..points.len() {
+            for b in a + 1..points.len() {
+                if (1.5..=15.0).contains(&(points[a].0 - points[b].0).norm()) {
+                    one_order.push(record(a, b));
+                }
+            }
+        }
+        let canonical: Vec<MapPair> = one_order
+            .iter()
+            .flat_map(|p| [*p, record(p.ends[1] as usize, p.ends[0] as usize)])
+            .filter(|p| may_match_canonical(p.relative_rad.map(f64::from), dtol))
+            .collect();
+        assert!(canonical.len() > one_order.len() && canonical.len() < 2 * one_order.len());
+        let (reference, index) = (
+            PairIndex::new(one_order.clone(), tol, dtol),
+            PairIndex::new(canonical, tol, dtol),
+        );
+        // The correspondences `[(scan, map); 2]` of a scan pair `s -> t` in an index.
+        let matches = |index: &PairIndex, s: (Point2<f64>, f64), t: (Point2<f64>, f64)| {
+            let (d, rs, rt, _) = pair_invariants(&s.0, s.1, &t.0, t.1);
+            let lookup = PairLookup {
+                distance_m: d,
+                relative_rad: [rs, rt],
+                bases: [true; BASE_BINS],
+            };
+            let mut found = Vec::new();
+            index.near(&lookup, &mut Vec::new(), |p| {
+                if (p.distance_m as f64 - d).abs() <= tol
+                    && angle_distance(rs, p.relative_rad[0] as f64) <= dtol
+                    && angle_distance(rt, p.relative_rad[1] as f64) <= dtol
+                {
+                    found.push(p.ends);
+                }
+            });
+            found
+        };
+        let mut total = 0;
+        for q in 0..400 {
+            // A scan pair near a map pair (within the tolerances, borders included) or at random.
+            let p = &one_order[q * 13 % one_order.len()];
+            let jitter = |(p, dir): (Point2<f64>, f64), rng: &mut rand_chacha::ChaCha8Rng| {
+                let r = if q % 3 == 0 { 3.0 } else { 0.07 };
+                (
+                    pt(p.x + rng.random_range(-r..r), p.y + rng.random_range(-r..r)),
+                    dir + rng.random_range(-dtol..dtol),
+                )
+            };
+            let s = jitter(points[p.ends[0] as usize], &mut rng);
+            let t = jitter(points[p.ends[1] as usize], &mut rng);
+            // Both orders against the pairs stored once, as (scan keypoint 0 or 1, map keypoint).
+            let mut expected: Vec<[(u8, u32); 2]> = matches(&reference, s, t)
+                .into_iter()
+                .map(|[x, y]| [(0, x), (1, y)])
+                .chain(
+                    matches(&reference, t, s)
+                        .into_iter()
+                        .map(|[x, y]| [(1, x), (0, y)]),
+                )
+                .map(|mut m| {
+                    m.sort_unstable();
+                    m
+                })
+                .collect();
+            // The canonical order alone against the pairs stored in the orders that can match.
+            let (_, rs, rt, _) = pair_invariants(&s.0, s.1, &t.0, t.1);
+            let (first, second, ids) = if orientation([rs, rt]) >= 0.0 {
+                (s, t, [0, 1])
+            } else {
+                (t, s, [1, 0])
+            };
+            let mut found: Vec<[(u8, u32); 2]> = matches(&index, first, second)
+                .into_iter()
+                .map(|[x, y]| {
+                    let mut m = [(ids[0], x), (ids[1], y)];
+                    m.sort_unstable();
+                    m
+                })
+                .collect();
+            expected.sort_unstable();
+            found.sort_unstable();
+            assert_eq!(found, expected, "query {q}");
+            total += found.len();
+        }
+        assert!(total > 400, "{total}");
     }
 
     #[test]

@@ -976,7 +976,7 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
     let index = MapIndex::build(&map.grid, &config).context("indexing the map")?;
     let s = index.stats();
     eprintln!(
-        "map indexed in {:.0} ms (distance field {:.0}, keypoints and triangles {:.0}, ICP trees {:.0}, branch-and-bound grids {:.0}): {} viewpoints every {:.2} m, {} map keypoints, {} triangles, {} pairs, {} occupied points",
+        "map indexed in {:.0} ms (distance field {:.0}, keypoints and triangles {:.0}, ICP trees {:.0}, branch-and-bound grids {:.0}): {} viewpoints every {:.2} m, {} map keypoints, {} triangles, {} pairs ({} records), {} occupied points",
         started.elapsed().as_secs_f64() * 1e3,
         s.verify_ms,
         s.features_ms,
@@ -987,6 +987,7 @@ fn run_localize(args: &LocalizeArgs) -> Result<()> {
         s.map_keypoints,
         s.map_triangles,
         s.map_pairs,
+        s.map_pair_records,
         s.map_points
     );
     // Scans are independent: localize them in parallel, print in input order.
