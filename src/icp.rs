@@ -921,21 +921,34 @@ impl NearestLookup {
         let limit_cells = pad / cell_m;
         let limit_d2 = limit_cells * limit_cells;
         let mut nearest = vec![u32::MAX; width * height];
-        for col in 0..width {
+        // A block of columns at a time, gathered and written row by row (the cells of a row side by
+        // side in memory), as the distance field's column pass is: the same transform of each.
+        const BLOCK: usize = 8;
+        let mut lines = vec![0.0; BLOCK * height];
+        let mut sources = vec![0usize; BLOCK * height];
+        for first in (0..width).step_by(BLOCK) {
+            let n = BLOCK.min(width - first);
             for row in 0..height {
-                line[row] = row_d2[row * width + col];
+                for (b, &d2) in row_d2[row * width + first..][..n].iter().enumerate() {
+                    lines[b * height + row] = d2;
+                }
             }
-            distance_transform_1d(
-                &line[..height],
-                &mut out[..height],
-                Some(&mut source[..height]),
-                &mut scratch,
-            );
+            for (line, source) in lines
+                .chunks_exact_mut(height)
+                .zip(sources.chunks_exact_mut(height))
+                .take(n)
+            {
+                distance_transform_1d(line, &mut out[..height], Some(source), &mut scratch);
+                line.copy_from_slice(&out[..height]);
+            }
             for row in 0..height {
-                if out[row] <= limit_d2 {
-                    let from_row = source[row];
-                    let from_col = row_col[from_row * width + col] as usize;
-                    nearest[row * width + col] = occupant[from_row * width + from_col];
+                for b in 0..n {
+                    if lines[b * height + row] <= limit_d2 {
+                        let col = first + b;
+                        let from_row = sources[b * height + row];
+                        let from_col = row_col[from_row * width + col] as usize;
+                        nearest[row * width + col] = occupant[from_row * width + from_col];
+                    }
                 }
             }
         }
@@ -946,6 +959,18 @@ impl NearestLookup {
         let mut distinct: Vec<u32> = Vec::with_capacity(9);
         for row in 1..height.saturating_sub(1) {
             for col in 1..width.saturating_sub(1) {
+                // Most cells lie inside one point's region, or beyond every point's padding: all
+                // nine entries alike, their one distinct point (or none) without a sort.
+                let centre = nearest[row * width + col];
+                let alike = (row - 1..=row + 1).all(|r| {
+                    nearest[r * width + col - 1..=r * width + col + 1]
+                        .iter()
+                        .all(|&i| i == centre)
+                });
+                if alike {
+                    neighbourhood[row * width + col] = centre;
+                    continue;
+                }
                 distinct.clear();
                 for r in row - 1..=row + 1 {
                     distinct.extend(

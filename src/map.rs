@@ -270,40 +270,14 @@ pub struct DistanceField {
 impl DistanceField {
     fn new(grid: &OccupancyGrid) -> Self {
         let (w, h) = (grid.width, grid.height);
-        let far = ((w * w + h * h) as f64) + 1.0;
-        let mut squared: Vec<f64> = grid
-            .cells
-            .iter()
-            .map(|&v| if v == OCCUPIED { 0.0 } else { far })
-            .collect();
-        let mut line = vec![0.0; w.max(h)];
-        let mut out = vec![0.0; w.max(h)];
-        let mut scratch = Scratch::new(w.max(h));
-        for row in 0..h {
-            line[..w].copy_from_slice(&squared[row * w..row * w + w]);
-            distance_transform_1d(&line[..w], &mut out[..w], None, &mut scratch);
-            squared[row * w..row * w + w].copy_from_slice(&out[..w]);
-        }
-        for col in 0..w {
-            for row in 0..h {
-                line[row] = squared[row * w + col];
-            }
-            distance_transform_1d(&line[..h], &mut out[..h], None, &mut scratch);
-            for row in 0..h {
-                squared[row * w + col] = out[row];
-            }
-        }
-        let any_occupied = grid.cells.contains(&OCCUPIED);
-        let distances_m = squared
-            .iter()
-            .map(|&d2| {
-                if any_occupied {
-                    (d2.sqrt() * grid.resolution_m) as f32
-                } else {
-                    f32::INFINITY
-                }
+        let distances_m = if grid.cells.contains(&OCCUPIED) {
+            let resolution_m = grid.resolution_m;
+            column_pass(&row_squared_distances(grid), w, h, |d2| {
+                (d2.sqrt() * resolution_m) as f32
             })
-            .collect();
+        } else {
+            vec![f32::INFINITY; w * h]
+        };
         Self {
             width: w,
             height: h,
@@ -408,6 +382,69 @@ fn axis_cell(
 /// [`axis_cell`]'s limit of the product for `count` cells.
 fn product_limit(count: usize) -> f64 {
     count.min(1 << 30) as f64
+}
+
+/// The squared distance [cells^2] from each cell to the nearest occupied cell of its row, row by
+/// row, and `far` (`w^2 + h^2 + 1`, more than any squared distance in the grid) in a row with none:
+/// the row pass of the two-pass transform. The transform of a row of 0s and `far`s is the nearest
+/// 0's squared distance, an exact integer, so two sweeps find it without the envelope's divisions
+/// (the same values).
+fn row_squared_distances(grid: &OccupancyGrid) -> Vec<f64> {
+    let (w, h) = (grid.width, grid.height);
+    let far = ((w * w + h * h) as f64) + 1.0;
+    let mut out = vec![far; w * h];
+    for (cells, out) in grid.cells.chunks_exact(w).zip(out.chunks_exact_mut(w)) {
+        let mut last = None;
+        for (q, (&cell, d2)) in cells.iter().zip(out.iter_mut()).enumerate() {
+            if cell == OCCUPIED {
+                last = Some(q);
+            }
+            if let Some(p) = last {
+                *d2 = ((q - p) * (q - p)) as f64;
+            }
+        }
+        let mut next = None;
+        for (q, (&cell, d2)) in cells.iter().zip(out.iter_mut()).enumerate().rev() {
+            if cell == OCCUPIED {
+                next = Some(q);
+            }
+            if let Some(p) = next {
+                *d2 = d2.min(((p - q) * (p - q)) as f64);
+            }
+        }
+    }
+    out
+}
+
+/// The column pass over the row pass's squared distances (`row_d2`, `w` x `h`, row by row), each
+/// result given to `finish`, in grid order. The columns are transformed a block at a time, each
+/// block gathered row by row (its cells of a row side by side in memory): one cell per row and
+/// column, strided by the width, had been most of the field's time on a large map (28 million
+/// cells on freiburg-campus). The same transform of the same columns: the same values.
+fn column_pass(row_d2: &[f64], w: usize, h: usize, finish: impl Fn(f64) -> f32) -> Vec<f32> {
+    const BLOCK: usize = 8;
+    let mut values = vec![0.0f32; w * h];
+    let mut lines = vec![0.0; BLOCK * h];
+    let mut out = vec![0.0; h];
+    let mut scratch = Scratch::new(h);
+    for first in (0..w).step_by(BLOCK) {
+        let n = BLOCK.min(w - first);
+        for row in 0..h {
+            for (b, &d2) in row_d2[row * w + first..][..n].iter().enumerate() {
+                lines[b * h + row] = d2;
+            }
+        }
+        for line in lines.chunks_exact_mut(h).take(n) {
+            distance_transform_1d(line, &mut out, None, &mut scratch);
+            line.copy_from_slice(&out);
+        }
+        for row in 0..h {
+            for (b, value) in values[row * w + first..][..n].iter_mut().enumerate() {
+                *value = finish(lines[b * h + row]);
+            }
+        }
+    }
+    values
 }
 
 /// Working memory of [`distance_transform_1d`], reused across lines.
@@ -630,6 +667,80 @@ mod tests {
         }
         let p = grid.cell_center(occupied[0]);
         assert_eq!(field.at_point(&p), Some(0.0));
+    }
+
+    /// The field as the two-pass transform computed it before its row pass took two sweeps and its
+    /// column pass blocks of columns (until 2026-12-25): one line at a time.
+    fn line_by_line_distances(grid: &OccupancyGrid) -> Vec<f32> {
+        let (w, h) = (grid.width(), grid.height());
+        let far = ((w * w + h * h) as f64) + 1.0;
+        let mut squared: Vec<f64> = grid
+            .cells()
+            .iter()
+            .map(|&v| if v == OCCUPIED { 0.0 } else { far })
+            .collect();
+        let (mut line, mut out) = (vec![0.0; w.max(h)], vec![0.0; w.max(h)]);
+        let mut scratch = Scratch::new(w.max(h));
+        for row in 0..h {
+            line[..w].copy_from_slice(&squared[row * w..row * w + w]);
+            distance_transform_1d(&line[..w], &mut out[..w], None, &mut scratch);
+            squared[row * w..row * w + w].copy_from_slice(&out[..w]);
+        }
+        for col in 0..w {
+            for row in 0..h {
+                line[row] = squared[row * w + col];
+            }
+            distance_transform_1d(&line[..h], &mut out[..h], None, &mut scratch);
+            for row in 0..h {
+                squared[row * w + col] = out[row];
+            }
+        }
+        let any_occupied = grid.cells().contains(&OCCUPIED);
+        squared
+            .iter()
+            .map(|&d2| {
+                if any_occupied {
+                    (d2.sqrt() * grid.resolution_m()) as f32
+                } else {
+                    f32::INFINITY
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn distance_field_is_the_line_by_line_transform_bit_for_bit() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(31);
+        // Widths around the column blocks, single rows and columns, sparse and dense grids, rows
+        // with no occupied cell, and grids with none or nothing else.
+        for (w, h, share) in [
+            (37, 29, 0.02),
+            (64, 3, 0.3),
+            (8, 1, 0.5),
+            (1, 13, 0.2),
+            (9, 17, 0.0),
+            (5, 4, 1.0),
+            (123, 77, 0.005),
+        ] {
+            let cells: Vec<i8> = (0..w * h)
+                .map(|_| {
+                    if rng.random_bool(share) {
+                        OCCUPIED
+                    } else {
+                        FREE
+                    }
+                })
+                .collect();
+            let grid = OccupancyGrid::new(w, h, 0.05, Pose2::identity(), cells).unwrap();
+            let field = grid.distance_field();
+            let expected = line_by_line_distances(&grid);
+            let same = field
+                .distances_m()
+                .iter()
+                .zip(&expected)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{w} x {h} at {share}");
+        }
     }
 
     #[test]
