@@ -419,8 +419,9 @@ fn row_squared_distances(grid: &OccupancyGrid) -> Vec<f64> {
 /// The column pass over the row pass's squared distances (`row_d2`, `w` x `h`, row by row), each
 /// result given to `finish`, in grid order. The columns are transformed a block at a time, each
 /// block gathered row by row (its cells of a row side by side in memory): one cell per row and
-/// column, strided by the width, had been most of the field's time on a large map (28 million
-/// cells on freiburg-campus). The same transform of the same columns: the same values.
+/// column, strided by the width, had been about half of the field's time on a large map (28
+/// million cells on freiburg-campus, in a sampling profile). The same transform of the same
+/// columns: the same values.
 fn column_pass(row_d2: &[f64], w: usize, h: usize, finish: impl Fn(f64) -> f32) -> Vec<f32> {
     const BLOCK: usize = 8;
     let mut values = vec![0.0f32; w * h];
