@@ -23,7 +23,7 @@
 
 use crate::error::ConfigError;
 use crate::geometry::{floor_i64, pose2, voxel_filter, Pose2};
-use crate::map::{distance_transform_1d, Scratch};
+use crate::map::{distance_transform_1d, transform_columns, Scratch};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, Point2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -921,37 +921,12 @@ impl NearestLookup {
         let limit_cells = pad / cell_m;
         let limit_d2 = limit_cells * limit_cells;
         let mut nearest = vec![u32::MAX; width * height];
-        // A block of columns at a time, gathered and written row by row (the cells of a row side by
-        // side in memory), as the distance field's column pass is: the same transform of each.
-        const BLOCK: usize = 8;
-        let mut lines = vec![0.0; BLOCK * height];
-        let mut sources = vec![0usize; BLOCK * height];
-        for first in (0..width).step_by(BLOCK) {
-            let n = BLOCK.min(width - first);
-            for row in 0..height {
-                for (b, &d2) in row_d2[row * width + first..][..n].iter().enumerate() {
-                    lines[b * height + row] = d2;
-                }
+        transform_columns(&row_d2, width, height, true, |row, col, d2, from_row| {
+            if d2 <= limit_d2 {
+                let from_col = row_col[from_row * width + col] as usize;
+                nearest[row * width + col] = occupant[from_row * width + from_col];
             }
-            for (line, source) in lines
-                .chunks_exact_mut(height)
-                .zip(sources.chunks_exact_mut(height))
-                .take(n)
-            {
-                distance_transform_1d(line, &mut out[..height], Some(source), &mut scratch);
-                line.copy_from_slice(&out[..height]);
-            }
-            for row in 0..height {
-                for b in 0..n {
-                    if lines[b * height + row] <= limit_d2 {
-                        let col = first + b;
-                        let from_row = sources[b * height + row];
-                        let from_col = row_col[from_row * width + col] as usize;
-                        nearest[row * width + col] = occupant[from_row * width + from_col];
-                    }
-                }
-            }
-        }
+        });
         // `get` takes the minimum of (squared distance, index) over a cell's distinct neighbourhood
         // points, which does not depend on their order.
         let mut neighbourhood = vec![u32::MAX; width * height];

@@ -272,9 +272,17 @@ impl DistanceField {
         let (w, h) = (grid.width, grid.height);
         let distances_m = if grid.cells.contains(&OCCUPIED) {
             let resolution_m = grid.resolution_m;
-            column_pass(&row_squared_distances(grid), w, h, |d2| {
-                (d2.sqrt() * resolution_m) as f32
-            })
+            let mut distances_m = vec![0.0f32; w * h];
+            transform_columns(
+                &row_squared_distances(grid),
+                w,
+                h,
+                false,
+                |row, col, d2, _| {
+                    distances_m[row * w + col] = (d2.sqrt() * resolution_m) as f32;
+                },
+            );
+            distances_m
         } else {
             vec![f32::INFINITY; w * h]
         };
@@ -416,16 +424,24 @@ fn row_squared_distances(grid: &OccupancyGrid) -> Vec<f64> {
     out
 }
 
-/// The column pass over the row pass's squared distances (`row_d2`, `w` x `h`, row by row), each
-/// result given to `finish`, in grid order. The columns are transformed a block at a time, each
-/// block gathered row by row (its cells of a row side by side in memory): one cell per row and
-/// column, strided by the width, had been about half of the field's time on a large map (28
-/// million cells on freiburg-campus, in a sampling profile). The same transform of the same
-/// columns: the same values.
-fn column_pass(row_d2: &[f64], w: usize, h: usize, finish: impl Fn(f64) -> f32) -> Vec<f32> {
+/// The column pass of the two-pass transform over squared distances `row_d2` (`w` x `h`, row by
+/// row, as the row pass left them): `visit(row, col, d2, source_row)` for every cell, with the
+/// row whose value attains `d2` when `with_sources` (0 otherwise). The columns are transformed a
+/// block at a time, each block gathered row by row (its cells of a row side by side in memory):
+/// one cell per row and column, strided by the width, had been about half of the distance field's
+/// time on a large map (28 million cells on freiburg-campus, in a sampling profile). The same
+/// transform of the same columns: the same values. The distance field and ICP's lookup grid
+/// both take their column pass here.
+pub(crate) fn transform_columns(
+    row_d2: &[f64],
+    w: usize,
+    h: usize,
+    with_sources: bool,
+    mut visit: impl FnMut(usize, usize, f64, usize),
+) {
     const BLOCK: usize = 8;
-    let mut values = vec![0.0f32; w * h];
     let mut lines = vec![0.0; BLOCK * h];
+    let mut sources = vec![0usize; BLOCK * h];
     let mut out = vec![0.0; h];
     let mut scratch = Scratch::new(h);
     for first in (0..w).step_by(BLOCK) {
@@ -435,17 +451,20 @@ fn column_pass(row_d2: &[f64], w: usize, h: usize, finish: impl Fn(f64) -> f32) 
                 lines[b * h + row] = d2;
             }
         }
-        for line in lines.chunks_exact_mut(h).take(n) {
-            distance_transform_1d(line, &mut out, None, &mut scratch);
+        for (line, source) in lines
+            .chunks_exact_mut(h)
+            .zip(sources.chunks_exact_mut(h))
+            .take(n)
+        {
+            distance_transform_1d(line, &mut out, with_sources.then_some(source), &mut scratch);
             line.copy_from_slice(&out);
         }
         for row in 0..h {
-            for (b, value) in values[row * w + first..][..n].iter_mut().enumerate() {
-                *value = finish(lines[b * h + row]);
+            for b in 0..n {
+                visit(row, first + b, lines[b * h + row], sources[b * h + row]);
             }
         }
     }
-    values
 }
 
 /// Working memory of [`distance_transform_1d`], reused across lines.
